@@ -1,0 +1,1 @@
+"""tiltup controllers: LQR and gain schedule, MPC, the tilt-up law, estimators, supervisor, firmware export."""

@@ -1,0 +1,1 @@
+"""tiltup verification: the firmware-rate closed loop, Monte Carlo campaigns, reports and the CLI."""
