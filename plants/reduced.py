@@ -41,6 +41,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.special import elliprf
 
+from .checks import InputError
 from .vehicle import Vehicle, load_vehicle
 
 SWITCH_ANGLE = math.radians(10.0)   #: rad, the paper's switching angle θ_s
@@ -127,19 +128,47 @@ def simulate_eq22(vehicle, Omega: float, omega_f: float, t_end: float, *, holdin
     return sol.t, sol.y[0], sol.y[1]
 
 
+def fall_integral(theta: float, k2: float) -> float | None:
+    """F(θ) of eq. 26 (dimensionless; θ in rad, k² dimensionless), or None where it is undefined.
+
+        F(θ) = ∫_θ^{π/2} dβ / √(cosβ − k² cos²β)
+
+    For 0 < θ ≤ π/2, with x = cosθ (DLMF 19.29.4, the lower limit c = 0 is a branch point),
+    F(θ) = 2 R_F((1 − x)/x, (1 + x)/x, (1 − k² x)/x).  For −π/2 < θ < 0 the path runs through
+    the upright and the integrand is even in β, so F(θ) = 2 F(0) − F(−θ).  None when the
+    radicand is not positive somewhere on the path (the swing turns back before θ) or θ is
+    outside (−π/2, π/2].
+    """
+    if not (-math.pi / 2 < theta <= math.pi / 2):
+        return None
+    if theta == math.pi / 2:
+        return 0.0
+    # Largest cosβ on the path [θ, π/2]: cosθ, or 1 if the path crosses the upright.
+    x_max = 1.0 if theta <= 0 else math.cos(theta)
+    if 1 - k2 * x_max <= 0:
+        return None
+
+    def F_pos(th):
+        x = math.cos(th)
+        return 2.0 * float(elliprf((1 - x) / x, (1 + x) / x, (1 - k2 * x) / x))
+
+    if theta >= 0:
+        return F_pos(theta)
+    return 2.0 * F_pos(0.0) - F_pos(-theta)
+
+
 def fall_time(ci: CompositeInertias, Omega: float, omega_f: float, theta: float, *, holding: bool = False):
-    """Eq. 26: time from rest at π/2 to ``theta`` on the first swing, or None if never reached (s)."""
+    """Eq. 26: time from rest at π/2 to ``theta`` on the first swing, or None if never reached (s).
+
+    ``theta`` in (−π/2, π/2] (rad); negative values are past the upright, on the same swing.
+    """
     eta_p, chi_p = _coeffs(ci, Omega, omega_f, holding)
     if eta_p <= 0:
         return None
-    x = math.cos(theta)
-    if x <= 0:
-        return 0.0 if theta >= math.pi / 2 else None
-    k2 = chi_p / (2 * eta_p)
-    # Every θ' in [θ, π/2] must be reachable: cosβ − k² cos²β > 0 on (0, x].
-    if 1 - k2 * x <= 0:
+    # t = F(θ)/√(2η),  η = η'/J,  k² = χ'/(2η')
+    F = fall_integral(theta, chi_p / (2 * eta_p))
+    if F is None:
         return None
-    F = 2.0 * float(elliprf((1 - x) / x, (1 + x) / x, (1 - k2 * x) / x))
     eta = eta_p / ci.J
     return F / math.sqrt(2 * eta)
 
@@ -164,13 +193,21 @@ class YawWindow:
 
 
 def _quadratic_interval(a, b, c):
-    """Interval where a Ω² + b Ω + c ≥ 0 for Ω > 0, with a < 0 (None if empty)."""
+    """Interval of Ω > 0 where a Ω² + b Ω + c ≥ 0, for c < 0 (None if empty; hi may be inf).
+
+    With c < 0 the set is one interval: [r₁, r₂] if a < 0, [r₊, ∞) if a > 0 (one root of
+    each sign), [−c/b, ∞) if a = 0 and b > 0.  a ≥ 0 happens when ΔI is negative enough.
+    """
+    if a == 0:
+        return (-c / b, math.inf) if b > 0 else None
     disc = b * b - 4 * a * c
     if disc < 0:
         return None
     r1 = (-b + math.sqrt(disc)) / (2 * a)
     r2 = (-b - math.sqrt(disc)) / (2 * a)
     lo, hi = min(r1, r2), max(r1, r2)
+    if a > 0:
+        return hi, math.inf
     if hi <= 0:
         return None
     return max(lo, 0.0), hi
@@ -217,7 +254,8 @@ def yaw_rate_window(vehicle, flywheel_speed: float | None = None, *, theta_s: fl
         return YawWindow(None, None, "liftoff", "liftoff", limits)
     if swing is None:
         return YawWindow(None, None, "first_swing", "first_swing", limits)
-    uppers = {"first_swing": swing[1], **limits}
+    # An unbounded first-swing interval (ΔI < 0 enough) gives no upper bound of its own.
+    uppers = ({"first_swing": swing[1]} if math.isfinite(swing[1]) else {}) | limits
     binding = min(uppers, key=uppers.get)
     lo_name = "first_swing" if swing[0] >= lift[0] else "liftoff"
     lo = max(swing[0], lift[0])
@@ -274,14 +312,26 @@ class Analysis:
     binding_limit: str
     limits: dict
     inertias: dict
-    momentum_factor_needed: float  #: H needed / H available at the best Ω (≤ 1: enough)
+    momentum_factor_needed: float  #: H needed / H available at the best Ω (≤ 1: enough; inf if H = 0)
     verdict: str
 
     def to_json(self) -> dict:
+        """A JSON-safe dict: windows as lists, non-finite numbers (e.g. no flywheel) as None."""
         d = asdict(self)
         d["yaw_rate_window"] = list(self.yaw_rate_window) if self.yaw_rate_window else None
         d["wheel_speed_window"] = list(self.wheel_speed_window) if self.wheel_speed_window else None
-        return d
+        return _json_safe(d)
+
+
+def _json_safe(obj):
+    # JSON has no inf/NaN; json.dumps would write the non-standard token Infinity.
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
 
 
 def _best_yaw_rate(ci, wf, theta_s):
@@ -296,6 +346,9 @@ def analyse(vehicle, *, wheel_speed: float | None = None, flywheel_speed: float 
     """The paper's tilt-up analysis of one vehicle at one operating point."""
     v = load_vehicle(vehicle)
     ci = composite_inertias(v)
+    for name, val in (("wheel_speed", wheel_speed), ("flywheel_speed", flywheel_speed), ("theta_s", theta_s)):
+        if val is not None and not math.isfinite(val):
+            raise InputError(f"{name} = {val!r}: must be a finite number (rad/s, or rad for theta_s)")
     wf = v.flywheel.nominal_speed if flywheel_speed is None else float(flywheel_speed)
     win = yaw_rate_window(v, wf, theta_s=theta_s)
     if wheel_speed is None:
@@ -337,9 +390,13 @@ def _verdict(ci, v, Om, wf, H, lhs, rhs, reach22, reach, ta22, ta, lim, theta_s)
     if reach:
         return (f"{v.name} reaches {sdeg:.0f} deg on the first swing at Omega = {Om:.3g} rad/s "
                 f"(H Omega = {H*Om:.3g} N m against m g h + r m h Omega^2 = {mgh + hold:.3g} N m).")
+    need, Om_best = momentum_factor_needed(ci, wf, theta_s)
+    need_txt = (f"to reach {sdeg:.0f} deg at any yaw rate its flywheel would need {need:.1f}x its momentum "
+                f"(best at Omega = {Om_best:.3g} rad/s)." if math.isfinite(need) else
+                "its flywheel has no momentum (H = 0 N m s), so no yaw rate can lift it.")
     if lhs <= rhs:
         return (f"{v.name} cannot lift off: eq. 24 fails, H Omega = {H*Om:.3g} N m < m g h = {mgh:.3g} N m "
-                f"(margin {lhs/rhs:.3f}).")
+                f"(margin {lhs/rhs:.3f}); " + need_txt)
     parts = [f"{v.name} satisfies eq. 24 (margin {lhs/rhs:.3f}) but cannot stand up at Omega = {Om:.3g} rad/s:"]
     if not reach22:
         parts.append(f"by eq. 22 alone the yaw centrifugal term Delta_I Omega^2 = {cen:.3g} N m overwhelms "
@@ -355,9 +412,7 @@ def _verdict(ci, v, Om, wf, H, lhs, rhs, reach22, reach, ta22, ta, lim, theta_s)
     if abs(Om) > lim[lim_min]:
         parts.append(f"holding O at this yaw rate exceeds the {lim_min.replace('_', ' ')} limit "
                      f"(Omega <= {lim[lim_min]:.3g} rad/s);")
-    need, Om_best = momentum_factor_needed(ci, wf, theta_s)
-    parts.append(f"to reach {sdeg:.0f} deg at any yaw rate its flywheel would need {need:.1f}x its momentum "
-                 f"(best at Omega = {Om_best:.3g} rad/s).")
+    parts.append(need_txt)
     return " ".join(parts)
 
 
@@ -371,4 +426,7 @@ def momentum_factor_needed(ci: CompositeInertias, omega_f: float, theta_s: float
     mgh = ci.mh * ci.g
     if a <= 0:
         return 1.0, float("inf")
-    return 2 * math.sqrt(mgh * a) / (ci.I1p * omega_f), math.sqrt(mgh / a)
+    H = ci.I1p * omega_f
+    # No momentum at all: no finite factor helps (and a negative H lifts only at Ω < 0).
+    factor = 2 * math.sqrt(mgh * a) / abs(H) if H != 0 else math.inf
+    return factor, math.sqrt(mgh / a)

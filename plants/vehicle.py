@@ -233,6 +233,16 @@ def _get(v: Vehicle, path: str):
 
 def _validate(v: Vehicle) -> None:
     src = v.source
+    # from_dict checks every number, but a Vehicle can also be built directly: inf passes "> 0".
+    parts = [("", v), ("motors.wheel.", v.motors.wheel), ("motors.flywheel.", v.motors.flywheel)]
+    parts += [(f"{name}.", getattr(v, name)) for name in _SECTIONS]
+    for prefix, obj in parts:
+        for f in fields(obj):
+            val = getattr(obj, f.name)
+            for i, x in enumerate(val if isinstance(val, tuple) else (val,)):
+                if isinstance(x, float) and not math.isfinite(x):
+                    where = prefix + f.name + (f"[{i}]" if isinstance(val, tuple) else "")
+                    _fail(src, where, x, "must be finite (no NaN or inf)")
     for path in sorted(_POSITIVE):
         val = _get(v, path)
         if not (val > 0):
@@ -284,9 +294,13 @@ def load_vehicle(spec) -> Vehicle:
     if not path.is_file():
         raise VehicleError(f"{spec}: no such vehicle file or preset (presets: {', '.join(PRESETS)})")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise VehicleError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:   # TOML is UTF-8 by definition
+        raise VehicleError(f"{path}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise VehicleError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return from_dict(data, source=str(path) if spec not in PRESETS else spec)
 
 
