@@ -81,12 +81,14 @@ from .requirements import REQUIREMENT_NAMES, Requirements
 __all__ = [
     "CampaignError", "Controller", "Normal", "Uniform", "Choice", "Fixed", "Distribution",
     "FalsifySettings", "Campaign", "TrialSpec", "TrialResult", "load_campaign", "parse_campaign",
-    "builtin_campaign_path", "BUILTIN_CAMPAIGNS", "sample_parameters", "draw_trial",
+    "builtin_campaign_path", "BUILTIN_CAMPAIGNS", "DEFAULT_TRIAL_FN", "sample_parameters", "draw_trial",
     "nominal_parameters", "apply_parameters", "fingerprint", "replay_command",
     "KNOB_HEADS", "KNOB_NAMES", "KNOB_NOMINALS", "VEHICLE_HEADS",
 ]
 
 BUILTIN_CAMPAIGNS = ("quick", "default")
+#: The closed-loop trial function used when a campaign names none (``trial_fn``): "module:function".
+DEFAULT_TRIAL_FN = "verification.closed_loop:simulate_trials"
 VEHICLE_HEADS = ("gravity", "chassis", "flywheel", "wheels", "motors", "ground", "imu", "encoders", "control")
 #: Simulation knobs that are not Vehicle fields but live under a vehicle head.
 KNOB_NAMES = ("control.delay_samples",)
