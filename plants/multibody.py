@@ -30,12 +30,14 @@ Optional speed servos: τ = K (ω_set − ω) before the limits.
 
 Integrator: classic RK4 at a fixed step ``dt`` (default 0.5 ms, four substeps of the 2 ms control
 period); the contact modes are frozen within a step.  The step is set by the stiffest regularised
-term (wheel slip: μN/(v_ε m_eff) ≈ 3·10³ s⁻¹ for the reference wheel), which RK4 keeps stable at
-λ·dt < 2.8; tests/test_multibody.py shows convergence against dt/4.
+terms (the wheel slip law, slope μN/v_ε on the wheel's effective mass I_w/r², and the hull spring).
+Measured on the reference tilt-up from lying with slip and hull contact (tests/test_multibody.py,
+``test_integrator_converges_with_contact_and_slip``): θ after 0.5 s differs from a 0.125 ms run by
+0.04° at 0.5 ms, 2° at 1 ms and 8° at 2 ms.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -82,8 +84,8 @@ def hull_corners(vehicle) -> np.ndarray:
 class ContactSettings:
     hull_stiffness: float = 1.0e4     #: N/m, per hull corner
     hull_damping: float = 150.0       #: N s/m, per hull corner
-    slip_velocity: float = 0.02       #: m/s, v_ε of the regularised Coulomb law (wheels and hull)
-    stick_velocity: float = 0.02      #: m/s, a slipping wheel re-sticks below this slip speed
+    slip_velocity: float = 0.05       #: m/s, v_ε of the regularised Coulomb law (wheels and hull)
+    stick_velocity: float = 0.05      #: m/s, a slipping wheel re-sticks below this slip speed
     baumgarte: float = 40.0           #: 1/s, drift correction of the velocity constraints
     hull: bool = True                 #: include hull–floor contact
 
@@ -116,7 +118,7 @@ class PlantModel:
     mu: np.ndarray           #: (n,) friction coefficient
     tau_max: np.ndarray      #: (n, 3) N m, motor torque limits (left, right, flywheel)
     speed_max: np.ndarray    #: (n, 3) rad/s, motor speed limits
-    corners: np.ndarray      #: (8, 3) m, hull corners, body frame
+    corners: np.ndarray      #: (n, 8, 3) m, hull corners, body frame
     contact: ContactSettings = field(default_factory=ContactSettings)
     speed_taper: float = 0.05
 
@@ -131,7 +133,7 @@ class PlantModel:
                    mu=np.array([v.ground.friction for v in vs]),
                    tau_max=np.array([[v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit] for v in vs]),
                    speed_max=np.array([[v.motors.wheel.speed_limit] * 2 + [v.motors.flywheel.speed_limit] for v in vs]),
-                   corners=hull_corners(vs[0]), contact=contact or ContactSettings(), **kw)
+                   corners=np.stack([hull_corners(v) for v in vs]), contact=contact or ContactSettings(), **kw)
 
     @classmethod
     def from_vehicle(cls, vehicle, n: int = 1, **kw) -> "PlantModel":
@@ -186,7 +188,7 @@ def _hull_forces(theta, u9, p, model: PlantModel):
     """Generalised hull-contact force (n, 9) and the total normal force on the hull (n,)."""
     n = theta.shape[0]
     c = model.contact
-    cx, cy, cz = (model.corners[:, k][None, :] for k in range(3))
+    cx, cy, cz = (model.corners[:, :, k] for k in range(3))
     th = theta[:, None]
     pt = p.T[:, :, None]
     r = _pget(p, "r")[:, None]
@@ -236,7 +238,20 @@ class Aux:
 def rhs(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, *, mu_override=None):
     """ẋ (n, 13) and :class:`Aux` for states x (n, 13), torque commands (n, 3), stick flags (n, 2 bool).
 
-    The torque commands are saturated inside (:func:`motor_torque`).
+    The torque commands are saturated inside (:func:`motor_torque`).  Trials with both wheels
+    sticking and no hold take the rolling fast path (:func:`rhs_rolling`), the others the general
+    path (:func:`rhs_general`, the reference); both give the same outputs to rounding.
+    """
+    fast = rolling_rows(stick, hold)
+    if fast.all():
+        return rhs_rolling(x, tau_cmd, model)
+    if not fast.any():
+        return rhs_general(x, tau_cmd, stick, model, hold, mu_override=mu_override)
+    return _rhs_split(x, tau_cmd, stick, model, fast, mu_override)
+
+
+def rhs_general(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, *, mu_override=None):
+    """The general path of :func:`rhs`: one augmented linear solve per trial (any contact mode, holds).
     """
     n = x.shape[0]
     p = model.p
@@ -456,3 +471,194 @@ def momentum(x, p):
     HOz = np.broadcast_to(lin_a[3], (n,))
     Hz = HOz + x[:, S.X] * lw[:, 1] - x[:, S.Y] * lw[:, 0]
     return lw, Hz
+
+
+# ==============================================================================================
+# Rolling fast path (issue 3).  Separate from the general path above, which stays the reference.
+# ==============================================================================================
+#
+# With both wheels sticking and no hold, the contact constraints leave the 4 independent speeds
+# ν = (v, Ω, θ̇, ω_f); the dependent ones are v_lat = 0, ω_L = (v − dΩ)/r − θ̇, ω_R = (v + dΩ)/r − θ̇
+# (plants/state.py).  With u = T ν + (dependent part) (T from plants/derive.py, J T = 0):
+#
+#     w        = (v̇_lat, ω̇_L, ω̇_R)_corr = (−β s_y, β s_xL / r, β s_xR / r)    (J w = −β J u)
+#     (Tᵀ M T) ν̇ = Tᵀ (f + Q_hull + τ − M w)
+#     u̇        = T ν̇ + w
+#     ρ        = M u̇ − f − Q_hull − τ = Jᵀ F                         (residual of the full rows)
+#     λ_xL = −ρ_ωL / r,  λ_xR = −ρ_ωR / r,  λ_y = ρ_vlat,
+#     N_L + N_R = ρ_vz,  N_L − N_R = (ρ_φ̇ − r λ_y) / d
+#
+# s_xL, s_xR, s_y are the contact slip velocities, so a state slightly off the constraint converges
+# back at the Baumgarte rate β exactly as in the general path.  One 4×4 SPD solve (unrolled LDLᵀ,
+# elementwise over the trial axis) replaces the 13×13 LU of the general path; tests/test_fastpath.py
+# checks ẋ and Aux against rhs_general to ~1e-10.  The core below uses only arithmetic and the
+# backend's sin/cos, so plants/compiled.py evaluates the same code on CasADi symbols.
+
+_R_IDX = dyn.PARAM_NAMES.index("r")
+_D_IDX = dyn.PARAM_NAMES.index("d")
+
+
+def _is_zero(c):
+    """True for the literal zeros the generated code returns (not for arrays or symbols)."""
+    return isinstance(c, (int, float)) and c == 0
+
+
+def _dot(coeffs, vals):
+    """Σ c_i v_i skipping literal-zero coefficients (saves array operations); 0.0 if all are zero."""
+    acc = None
+    for c, v in zip(coeffs, vals):
+        if _is_zero(c) or _is_zero(v):
+            continue
+        term = c * v
+        acc = term if acc is None else acc + term
+    return 0.0 if acc is None else acc
+
+
+def solve_spd4(A, b):
+    """Solve A x = b for a symmetric positive definite 4×4 A by an unrolled LDLᵀ factorisation.
+
+    ``A`` is a flat row-major list of 16 entries (only the lower triangle is read), ``b`` a list of 4;
+    entries may be numpy arrays (elementwise over trials), floats or CasADi symbols.  No pivoting is
+    needed for SPD matrices (the rolling mass matrix Tᵀ M T is one: M is, and T has full rank).
+    """
+    a = lambda i, j: A[4 * i + j]   # noqa: E731
+    # A = L D Lᵀ, column by column.
+    D0 = a(0, 0)
+    L10, L20, L30 = a(1, 0) / D0, a(2, 0) / D0, a(3, 0) / D0
+    D1 = a(1, 1) - L10 * a(1, 0)
+    L21 = (a(2, 1) - L20 * a(1, 0)) / D1
+    L31 = (a(3, 1) - L30 * a(1, 0)) / D1
+    D2 = a(2, 2) - L20 * a(2, 0) - L21 * L21 * D1
+    L32 = (a(3, 2) - L30 * a(2, 0) - L31 * L21 * D1) / D2
+    D3 = a(3, 3) - L30 * a(3, 0) - L31 * L31 * D1 - L32 * L32 * D2
+    # L y = b
+    y0 = b[0]
+    y1 = b[1] - L10 * y0
+    y2 = b[2] - L20 * y0 - L21 * y1
+    y3 = b[3] - L30 * y0 - L31 * y1 - L32 * y2
+    # D Lᵀ x = y
+    x3 = y3 / D3
+    x2 = y2 / D2 - L32 * x3
+    x1 = y1 / D1 - L21 * x2 - L31 * x3
+    x0 = y0 / D0 - L10 * x1 - L20 * x2 - L30 * x3
+    return [x0, x1, x2, x3]
+
+
+def rolling_core(theta, u, fb, p, beta, B):
+    """Rolling accelerations and contact forces from the generalised forces (generic over backends).
+
+    ``theta``: pitch; ``u``: the 9 speeds of plants/derive.py (v_z = φ̇ = 0); ``fb``: the 9
+    generalised forces f + Q_hull + τ (N or N m); ``p``: the 19 parameters; ``beta``: Baumgarte
+    rate (1/s); ``B``: backend with ``sin``/``cos``.  Returns ``(udot, normal, ground, slip)``:
+    udot = the 7 free-speed derivatives (v, v_lat, Ω, θ̇, ω_f, ω_L, ω_R order), normal = (N_L, N_R) N,
+    ground = (λ_xL, λ_xR, λ_y) N (λ_y the total lateral force), slip = (s_xL, s_xR, s_y) m/s.
+    """
+    r, d = p[_R_IDX], p[_D_IDX]
+    # Contact slip velocities (rows xL, xR, y of wheel_contact_jacobian at φ̇ = ż = 0).
+    s_xL = u[0] - d * u[4] - r * u[5] - r * u[7]
+    s_xR = u[0] + d * u[4] - r * u[5] - r * u[8]
+    s_y = u[1]
+    # Dependent accelerations that make J u̇ = −β J u (the T ν̇ part satisfies J T ν̇ = 0).
+    w_lat = -beta * s_y
+    w_L = beta * s_xL / r
+    w_R = beta * s_xR / r
+    w = (w_lat, w_L, w_R)
+    Md = dyn.dependent_mass_columns(theta, p, B)          # (9×3) row-major
+    # y = f + Q + τ − M w
+    y = [fb[k] - _dot(Md[3 * k:3 * k + 3], w) for k in range(9)]
+    # g = Tᵀ y
+    g = [y[0] + (y[7] + y[8]) / r, y[4] + d * (y[8] - y[7]) / r, y[5] - y[7] - y[8], y[6]]
+    # (Tᵀ M T) ν̇ = g
+    nd = solve_spd4(dyn.rolling_mass_matrix(theta, p, B), g)
+    # u̇ = T ν̇ + w
+    udot = [nd[0], w_lat, nd[1], nd[2], nd[3],
+            nd[0] / r - d * nd[1] / r - nd[2] + w_L,
+            nd[0] / r + d * nd[1] / r - nd[2] + w_R]
+    # ρ_k = (M T ν̇)_k + (M w)_k − fb_k = (M T ν̇)_k − y_k on the rows v_lat, v_z, φ̇, ω_L, ω_R.
+    MTr = dyn.rolling_reaction_matrix(theta, p, B)          # (5×4) row-major
+    rho = [_dot(MTr[4 * j:4 * j + 4], nd) - y[k] for j, k in enumerate(dyn.REACTION_ROWS)]
+    rho_lat, rho_z, rho_phi, rho_L, rho_R = rho
+    lam_xL = -rho_L / r
+    lam_xR = -rho_R / r
+    lam_y = rho_lat
+    n_sum = rho_z
+    n_dif = (rho_phi - r * lam_y) / d
+    normal = (0.5 * (n_sum + n_dif), 0.5 * (n_sum - n_dif))
+    return udot, normal, (lam_xL, lam_xR, lam_y), (s_xL, s_xR, s_y)
+
+
+def rolling_rows(stick, hold: Hold | None = None) -> np.ndarray:
+    """(n,) bool: trials that take the rolling fast path (both wheels sticking, no active hold)."""
+    if hold is not None and len(hold.speeds):
+        return np.zeros(stick.shape[0], dtype=bool)
+    return stick[:, 0] & stick[:, 1]
+
+
+def rhs_rolling(x, tau_cmd, model: PlantModel):
+    """ẋ (n, 13) and :class:`Aux` with both wheels rolling for every trial (no hold): the fast path.
+
+    Same outputs as ``rhs_general(x, tau_cmd, ones((n, 2), bool), model)`` to rounding.
+    """
+    n = x.shape[0]
+    xt = np.ascontiguousarray(x.T)        # (13, n): one contiguous row per state
+    pt = np.ascontiguousarray(model.p.T)  # (19, n)
+    theta = xt[S.THETA]
+    u = [xt[S.V], xt[S.VLAT], 0.0, 0.0, xt[S.YAW_RATE], xt[S.THETA_DOT], xt[S.FW_SPEED],
+         xt[S.WL_SPEED], xt[S.WR_SPEED]]
+    fb = list(dyn.forcing(theta, *u, pt, NUMPY))
+    tau = motor_torque(tau_cmd, motor_speeds(x), model.tau_max, model.speed_max, model.speed_taper)
+    hullN = np.zeros(n)
+    if model.contact.hull:
+        Qh, hullN = _hull_forces(theta, _u9(x), model.p, model)
+        if np.any(Qh):
+            Qt = Qh.T
+            fb = [fb[k] + Qt[k] for k in range(9)]
+    # Motor torques are unit generalised forces on ω_f, ω_L, ω_R.
+    fb[6] = fb[6] + tau[:, S.TAU_FW]
+    fb[7] = fb[7] + tau[:, S.TAU_WL]
+    fb[8] = fb[8] + tau[:, S.TAU_WR]
+    udot, normal, ground, slip = rolling_core(theta, u, fb, pt, model.contact.baumgarte, NUMPY)
+    out = np.empty((S.NX, n))
+    psi = xt[S.YAW]
+    v, vl = xt[S.V], xt[S.VLAT]
+    out[S.X] = v * np.cos(psi) - vl * np.sin(psi)
+    out[S.Y] = v * np.sin(psi) + vl * np.cos(psi)
+    out[S.YAW] = xt[S.YAW_RATE]
+    out[S.THETA] = xt[S.THETA_DOT]
+    out[S.WL_ANG] = xt[S.WL_SPEED]
+    out[S.WR_ANG] = xt[S.WR_SPEED]
+    for i, e in enumerate(udot):
+        out[S.V + i] = e
+    lam_xL, lam_xR, lam_y = ground
+    s_xL, s_xR, s_y = slip
+    half = 0.5 * lam_y
+    aux = Aux(normal=np.stack(normal, axis=1),
+              ground=np.stack([lam_xL, lam_xR, half, half], axis=1),
+              slip=np.stack([np.stack([s_xL, s_y], axis=1), np.stack([s_xR, s_y], axis=1)], axis=1),
+              hull_normal=hullN, tau=tau, hold=np.zeros((n, 0)))
+    return out.T, aux
+
+
+def subset_model(model: PlantModel, idx) -> PlantModel:
+    """The trials ``idx`` of a batch model (every per-trial array indexed on its leading axis)."""
+    corners = model.corners[idx] if model.corners.ndim == 3 else model.corners
+    return replace(model, p=model.p[idx], mu=model.mu[idx], tau_max=model.tau_max[idx],
+                   speed_max=model.speed_max[idx], corners=corners)
+
+
+def _rhs_split(x, tau_cmd, stick, model, fast, mu_override):
+    """Fast path on the rolling trials, general path on the rest; outputs merged in trial order."""
+    n = x.shape[0]
+    fi, gi = np.flatnonzero(fast), np.flatnonzero(~fast)
+    xd_f, a_f = rhs_rolling(x[fi], tau_cmd[fi], subset_model(model, fi))
+    mo = mu_override if mu_override is None or np.ndim(mu_override) == 0 else np.asarray(mu_override)[gi]
+    xd_g, a_g = rhs_general(x[gi], tau_cmd[gi], stick[gi], subset_model(model, gi), None, mu_override=mo)
+    xdot = np.empty((n, S.NX))
+    xdot[fi], xdot[gi] = xd_f, xd_g
+    fields = {}
+    for name in ("normal", "ground", "slip", "hull_normal", "tau", "hold"):
+        ef, eg = getattr(a_f, name), getattr(a_g, name)
+        out = np.empty((n,) + ef.shape[1:])
+        out[fi], out[gi] = ef, eg
+        fields[name] = out
+    return xdot, Aux(**fields)

@@ -1,0 +1,235 @@
+"""The nonlinear multibody plant against invariants, closed forms and the paper's reduced model."""
+import math
+
+import numpy as np
+import pytest
+
+from plants import state as S
+from plants.multibody import (ContactSettings, Hold, Plant, PlantModel, PlantSettings, energy, momentum,
+                              motor_torque, rhs, rolling_state)
+from plants.reduced import composite_inertias, simulate_eq22
+from plants.symbolic import rolling_dynamics
+from plants.vehicle import load_vehicle
+
+REF = load_vehicle("reference")
+NO_HULL = ContactSettings(hull=False)
+
+
+def _run(plant, n_steps, record=None):
+    out = []
+    cmd = np.zeros((plant.model.n, 3))
+    for k in range(n_steps):
+        plant.substep(cmd)
+        if record is not None and (k + 1) % record == 0:
+            out.append(plant.x[0].copy())
+    return np.array(out)
+
+
+def test_unpowered_frictionless_conserves_energy_and_momentum():
+    """Tumbling start, no friction anywhere, no motor torque, no hull: over 10 s energy, horizontal
+    momentum and the vertical angular momentum about a fixed point are conserved."""
+    model = PlantModel.from_vehicle(REF, 3, contact=NO_HULL)
+    x0 = np.stack([rolling_state(model.p[0], theta=0.4, theta_dot=1.5, yaw_rate=2.0, flywheel_speed=400.0, forward_speed=0.3),
+                   rolling_state(model.p[0], theta=-0.2, theta_dot=-2.0, yaw_rate=-1.0, flywheel_speed=-800.0),
+                   rolling_state(model.p[0], theta=1.0, theta_dot=0.5, yaw_rate=3.0, flywheel_speed=100.0, forward_speed=-0.5)])
+    plant = Plant(model, PlantSettings(dt=1e-3), mu_override=np.zeros(3))
+    plant.reset(x0)
+    plant.stick[:] = False
+    T0, V0 = energy(plant.x, model.p)
+    P0, H0 = momentum(plant.x, model.p)
+    _run(plant, 10_000)
+    T1, V1 = energy(plant.x, model.p)
+    P1, H1 = momentum(plant.x, model.p)
+    E0 = T0 + V0
+    assert np.max(np.abs((T1 + V1) - E0) / E0) < 1e-6
+    assert np.max(np.abs(P1[:, :2] - P0[:, :2])) < 1e-6      # kg m/s, RK4 truncation over 10 s
+    assert np.max(np.abs(H1 - H0)) < 1e-6
+    # It really tumbled: pitch and yaw moved a lot.
+    assert np.all(np.abs(plant.x[:, S.YAW] - x0[:, S.YAW]) > 1.0)
+
+
+def test_rolling_without_slip_conserves_energy():
+    """Ideal rolling constraints do no work: unpowered rolling conserves energy (no hull)."""
+    model = PlantModel.from_vehicle(REF, 2, contact=NO_HULL)
+    model.mu[:] = 50.0     # never slips
+    x0 = np.stack([rolling_state(model.p[0], theta=0.3, theta_dot=0.5, yaw_rate=1.0, flywheel_speed=300.0, forward_speed=0.2),
+                   rolling_state(model.p[0], theta=-0.1, yaw_rate=-2.0, flywheel_speed=-500.0)])
+    plant = Plant(model, PlantSettings(dt=5e-4))
+    plant.reset(x0)
+    E0 = sum(energy(plant.x, model.p))
+    _run(plant, 4000)
+    E1 = sum(energy(plant.x, model.p))
+    assert plant.stick.all()
+    assert np.max(np.abs(E1 - E0) / E0) < 1e-6
+
+
+def _precession_rate(theta0, omega_f, seconds):
+    v = REF
+    model = PlantModel.from_vehicle(v, 1, contact=NO_HULL)
+    pin = Hold(speeds=(S.V, S.VLAT), forces=(S.V, S.VLAT), targets=(0.0, 0.0))
+    plant = Plant(model, PlantSettings(dt=5e-4), hold=pin, mu_override=np.zeros(1))
+    x0 = rolling_state(model.p[0], theta=theta0, flywheel_speed=omega_f)
+    plant.reset(x0)
+    plant.stick[:] = False
+    steps = int(seconds / 5e-4)
+    _run(plant, steps)
+    return (plant.x[0, S.YAW] - x0[S.YAW]) / seconds, plant
+
+
+def test_pinned_spinning_top_precesses_at_mgh_over_H():
+    """O pinned, flywheel spinning, body released from rest lying horizontal (θ = 90°): the mean
+    precession rate is m g h / H (H = I'1 × absolute spin) within 1 %."""
+    ci = composite_inertias(REF)
+    omega_f = 2.0 * REF.flywheel.nominal_speed     # a fast top: nutation well separated from precession
+    rate, plant = _precession_rate(math.pi / 2, omega_f, 3.0)
+    H = ci.I1p * omega_f
+    expected = ci.mh * ci.g / H
+    assert rate == pytest.approx(expected, rel=0.01)
+    # Sign: Ω H > 0 is the precession that holds the body up (same sign as the lifting product).
+    assert rate > 0
+
+
+def test_tilted_top_matches_exact_steady_precession():
+    """At θ = 60° the yaw centrifugal term shifts the precession from m g h / H; the full plant follows
+    the steady-precession root of ΔI cosθ Ω² − H Ω + m g h = 0 (eq. 21 with θ̈ = 0)."""
+    ci = composite_inertias(REF)
+    th = math.radians(60)
+    omega_f = 2.0 * REF.flywheel.nominal_speed
+    H = ci.I1p * omega_f
+    a, b, c = ci.dI * math.cos(th), -H, ci.mh * ci.g
+    steady = (-b - math.sqrt(b * b - 4 * a * c)) / (2 * a)
+    # Start exactly in steady precession (absolute spin chosen so the relative speed is omega_f).
+    model = PlantModel.from_vehicle(REF, 1, contact=NO_HULL)
+    pin = Hold(speeds=(S.V, S.VLAT), forces=(S.V, S.VLAT), targets=(0.0, 0.0))
+    fly = Hold(speeds=(S.V, S.VLAT, S.FW_SPEED), forces=(S.V, S.VLAT, S.FW_SPEED), targets=(0.0, 0.0, omega_f))
+    plant = Plant(model, PlantSettings(dt=5e-4), hold=fly, mu_override=np.zeros(1))
+    plant.reset(rolling_state(model.p[0], theta=th, yaw_rate=steady, flywheel_speed=omega_f))
+    plant.stick[:] = False
+    X = _run(plant, 2000, record=100)
+    assert np.max(np.abs(X[:, S.THETA] - th)) < 1e-4          # it stays at 60°: steady precession
+    assert np.max(np.abs(X[:, S.YAW_RATE] - steady)) < 1e-3
+    assert abs(steady - c / H) / (c / H) > 0.005              # and that differs from m g h / H
+    del pin
+
+
+def _held_run(theta0, Omega, omega_f, t_end, *, by_wheels):
+    """Full plant with Ω, ω_f held exactly and O held either by a pin or by the wheel motors."""
+    model = PlantModel.from_vehicle(REF, 1, contact=NO_HULL)
+    if by_wheels:
+        model.mu[:] = 50.0
+        hold = Hold(speeds=(S.V, S.YAW_RATE, S.FW_SPEED), forces=(S.WL_SPEED, S.WR_SPEED, S.FW_SPEED),
+                    targets=(0.0, Omega, omega_f))
+        plant = Plant(model, PlantSettings(dt=2.5e-4), hold=hold)
+    else:
+        hold = Hold(speeds=(S.V, S.VLAT, S.YAW_RATE, S.FW_SPEED), forces=(S.V, S.VLAT, S.YAW_RATE, S.FW_SPEED),
+                    targets=(0.0, 0.0, Omega, omega_f))
+        plant = Plant(model, PlantSettings(dt=2.5e-4), hold=hold, mu_override=np.zeros(1))
+    plant.reset(rolling_state(model.p[0], theta=theta0, yaw_rate=Omega, flywheel_speed=omega_f))
+    if not by_wheels:
+        plant.stick[:] = False
+    n = int(round(t_end / 2.5e-4))
+    X = _run(plant, n, record=40)
+    t = np.arange(1, len(X) + 1) * 40 * 2.5e-4
+    return t, X, plant
+
+
+def test_pinned_O_with_held_speeds_is_exactly_eq22():
+    """O pinned (the pin supplies the centripetal force), Ω and ω_f held: the full plant reproduces
+    eq. 22 without any O-holding moment."""
+    Om, wf = 5.0, REF.flywheel.nominal_speed
+    th0 = math.pi / 2 - 0.01
+    t, X, _ = _held_run(th0, Om, wf, 0.25, by_wheels=False)
+    t22, th22, _ = simulate_eq22(REF, Om, wf, t[-1], theta0=th0, n_eval=len(t) + 1)
+    assert np.max(np.abs(X[:, S.THETA] - th22[1:])) < 1e-6
+    assert X[:, S.THETA].min() < math.radians(30)   # it really rose
+
+
+def test_O_held_by_the_wheels_matches_reduced_model_with_holding_moment():
+    """O held by the wheels through rolling contact: the ground's centripetal push reaches the chassis as
+    the O-holding moment r m h Ω² sinθ.  The full plant is then close to eq. 22 + holding moment and far
+    from eq. 22 alone; it matches exactly the reduced model that also keeps the wheel-transmitted
+    tangential terms r m h (θ̇² sinθ − θ̈ cosθ)."""
+    ci = composite_inertias(REF)
+    Om, wf = 5.0, REF.flywheel.nominal_speed
+    th0 = math.pi / 2 - 0.01
+    t, X, plant = _held_run(th0, Om, wf, 0.12, by_wheels=True)   # before the wheels would unload
+    _, th_hold, _ = simulate_eq22(REF, Om, wf, t[-1], theta0=th0, n_eval=len(t) + 1, holding=True)
+    _, th_22, _ = simulate_eq22(REF, Om, wf, t[-1], theta0=th0, n_eval=len(t) + 1, holding=False)
+    th = X[:, S.THETA]
+    err_hold = np.max(np.abs(th - th_hold[1:]))
+    err_22 = np.max(np.abs(th - th_22[1:]))
+    assert err_hold < 0.35 * err_22
+
+    # Exact reduced model held by wheels: (J + r m h cosθ) θ̈ = (m g h − H Ω + r m h Ω²) sinθ
+    #   + ΔI Ω² sinθ cosθ + r m h θ̇² sinθ.
+    from scipy.integrate import solve_ivp
+    H = ci.I1p * wf
+    rmh = ci.r * ci.mh
+
+    def f(_, y):
+        s, c = math.sin(y[0]), math.cos(y[0])
+        return [y[1], ((ci.mh * ci.g - H * Om + rmh * Om**2) * s + ci.dI * Om**2 * s * c + rmh * y[1] ** 2 * s)
+                / (ci.J + rmh * c)]
+    sol = solve_ivp(f, (0, t[-1]), [th0, 0.0], t_eval=t, rtol=1e-11, atol=1e-12, method="DOP853")
+    assert np.max(np.abs(th - sol.y[0])) < 1e-5
+    # The size of the O-holding moment at this yaw rate, against gravity's: about a quarter.
+    ratio = rmh * Om**2 / (ci.mh * ci.g)
+    assert 0.2 < ratio < 0.3
+
+
+def test_batch_equals_single_and_casadi_equals_numpy():
+    rng = np.random.default_rng(1)
+    model1 = PlantModel.from_vehicle(REF, 1)
+    n = 12
+    modeln = PlantModel.from_vehicle(REF, n)
+    X = np.stack([rolling_state(model1.p[0], theta=rng.uniform(-1.6, 1.6), theta_dot=rng.normal(),
+                                yaw_rate=rng.normal(0, 3), forward_speed=rng.normal(0, 0.5),
+                                flywheel_speed=rng.uniform(-1200, 1200)) for _ in range(n)])
+    X[:, S.THETA][:3] = [1.62, 1.6, -1.62]          # some with the hull on the floor
+    U = rng.uniform(-0.2, 0.2, size=(n, 3))
+    stick = rng.uniform(size=(n, 2)) < 0.7
+    xd_b, aux_b = rhs(X, U, stick, modeln)
+    for i in range(n):
+        xd_1, aux_1 = rhs(X[i:i + 1], U[i:i + 1], stick[i:i + 1], model1)
+        np.testing.assert_allclose(xd_1[0], xd_b[i], rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(aux_1.normal[0], aux_b.normal[i], rtol=1e-13, atol=1e-12)
+    f = rolling_dynamics(REF)
+    nohull = PlantModel.from_vehicle(REF, n, contact=NO_HULL)
+    xd_r, _ = rhs(X, U, np.ones((n, 2), bool), nohull)
+    for i in range(n):
+        np.testing.assert_allclose(np.asarray(f(X[i], U[i])).ravel(), xd_r[i], rtol=1e-10, atol=1e-9)
+    fh = rolling_dynamics(REF, hull=True)
+    xd_h, _ = rhs(X, U, np.ones((n, 2), bool), modeln)
+    # The CasADi hull contact is a smoothed version: equal away from contact, close in contact.
+    for i in range(3, n):
+        np.testing.assert_allclose(np.asarray(fh(X[i], U[i])).ravel(), xd_h[i], rtol=1e-10, atol=1e-9)
+
+
+def test_motor_limits_saturate_inside_the_plant():
+    tau_max = np.array([[1.2, 1.2, 0.2]])
+    speed_max = np.array([[60.0, 60.0, 1256.6]])
+    tau = motor_torque(np.array([[5.0, -5.0, 1.0]]), np.array([[0.0, 0.0, 0.0]]), tau_max, speed_max)
+    np.testing.assert_allclose(tau, [[1.2, -1.2, 0.2]])
+    # At the speed limit no torque in the driving direction, full braking torque.
+    tau = motor_torque(np.array([[1.0, 1.0, 0.1]]), np.array([[60.0, -60.0, 1256.6]]), tau_max, speed_max)
+    np.testing.assert_allclose(tau, [[0.0, 1.0, 0.0]])
+
+
+def test_integrator_converges_with_contact_and_slip():
+    """Tilt-up from lying with hull contact and wheel slip: the 0.5 ms default step agrees with a 4x finer
+    step to well below the quantities of interest, and the error shrinks as the step shrinks."""
+    from plants.scenario import resting_state
+    x0 = resting_state(REF, flywheel_speed=REF.flywheel.nominal_speed)
+    cmd = np.array([[-9.375, 9.375, REF.flywheel.nominal_speed]])
+    finals = {}
+    for dt in (2e-3, 5e-4, 1.25e-4):
+        plant = Plant(PlantModel.from_vehicle(REF, 1), PlantSettings(dt=dt), servo=(True, True, True))
+        plant.reset(x0)
+        plant.step(cmd, 0.5)
+        finals[dt] = plant.x[0].copy()
+    ref = finals[1.25e-4]
+    e2 = abs(finals[2e-3][S.THETA] - ref[S.THETA])
+    e05 = abs(finals[5e-4][S.THETA] - ref[S.THETA])
+    assert e05 < math.radians(0.2)
+    assert e2 > 5 * e05
+    assert ref[S.THETA] < math.radians(50)       # it is rising: the comparison is not of a body at rest
