@@ -182,8 +182,8 @@ def run_campaign(campaign: Campaign, trial_fn, *, store: TrialStore, workers: in
                         for fut in finished:
                             finish(fut.result())
                 except BaseException:
-                    for fut in pending:
-                        fut.cancel()
+                    # keep what is committed; do not wait for the queue behind the trials in flight
+                    pool.shutdown(wait=False, cancel_futures=True)
                     raise
         else:
             nworkers = _run_dask(scheduler, ref, campaign, chunks, finish)

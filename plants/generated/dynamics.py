@@ -7,6 +7,11 @@ leading trial axis; on casadi they are SX/MX scalars.
 """
 PARAM_NAMES = ('g', 'm_c', 'c_x', 'c_y', 'c_z', 'I_cx', 'I_cy', 'I_cz', 'm_f', 'f_x', 'f_y', 'f_z', 'I_fa', 'I_ft', 'r', 'd', 'm_w', 'I_wa', 'I_wt')
 SPEED_NAMES = ('v', 'v_lat', 'v_z', 'phi_dot', 'yaw_rate', 'theta_dot', 'flywheel_speed', 'wheel_left_speed', 'wheel_right_speed')
+# Rolling fast path: independent speeds ν, dependent speeds and the residual rows giving the contact
+# forces (indices into the 9 speeds); rolling_* functions use u = T ν, see plants/derive.py.
+ROLLING_INDEPENDENT = (0, 4, 5, 6)
+ROLLING_DEPENDENT = (1, 7, 8)
+REACTION_ROWS = (1, 2, 3, 7, 8)
 
 def mass_matrix(theta, p, B):
     sin, cos = B.sin, B.cos
@@ -303,5 +308,107 @@ def momentum(theta, u1, u2, u3, u4, u5, u6, u7, u8, u9, p, B):
     t19 = 2*I_wt
     t20 = (d)*(d)*t2
     return [t0 + t1 - t12*t8 + t2*u1 - t3*t7, t13 + t14 + t16 + t18 + t2*u2, t12*t3 - t7*t8, -c_y*t0 - f_y*t1 + t13*t15 + t14*t17 + t3*(I_cx*t4 + I_ft*t4 + c_y*t5 + c_z*t16 + f_y*t6 + f_z*t18 + t19*t4 + t20*t4) + t8*(I_cz*t9 + I_fa*(t9 + u7) + c_x*t16 + c_y*t10 + f_x*t18 + f_y*t11 + t19*t9 + t20*t9)]
+
+
+def rolling_mass_matrix(theta, p, B):
+    sin, cos = B.sin, B.cos
+    g = p[0]
+    m_c = p[1]
+    c_x = p[2]
+    c_y = p[3]
+    c_z = p[4]
+    I_cx = p[5]
+    I_cy = p[6]
+    I_cz = p[7]
+    m_f = p[8]
+    f_x = p[9]
+    f_y = p[10]
+    f_z = p[11]
+    I_fa = p[12]
+    I_ft = p[13]
+    r = p[14]
+    d = p[15]
+    m_w = p[16]
+    I_wa = p[17]
+    I_wt = p[18]
+    t0 = 2*m_w
+    t1 = (2*I_wa)/((r)*(r))
+    t2 = c_y*m_c
+    t3 = f_y*m_f
+    t4 = sin(theta)
+    t5 = (t4)*(t4)
+    t6 = cos(theta)
+    t7 = (t6)*(t6)
+    t8 = t5 + t7
+    t9 = -t8*(t2 + t3)
+    t10 = c_x*t4 - c_z*t6
+    t11 = f_x*t4 - f_z*t6
+    t12 = -m_c*t10 - m_f*t11
+    t13 = 2*I_wt
+    t14 = (d)*(d)
+    t15 = (c_y)*(c_y)
+    t16 = (f_y)*(f_y)
+    t17 = t10*t2 + t11*t3
+    t18 = I_fa*t6
+    return [m_c + m_f + t0 + t1, t9, t12, 0, t9, I_cx*t5 + I_cz*t7 + I_fa*t7 + I_ft*t5 + m_c*(t15*t5 + t15*t7 + (c_x*t6 + c_z*t4)*(c_x*t6 + c_z*t4)) + m_f*(t16*t5 + t16*t7 + (f_x*t6 + f_z*t4)*(f_x*t6 + f_z*t4)) + t0*t14*t8 + t1*t14 + t13*t5 + t13*t7, t17, t18, t12, t17, I_cy + I_ft + m_c*((c_x)*(c_x) + (c_z)*(c_z)) + m_f*((f_x)*(f_x) + (f_z)*(f_z)), 0, 0, t18, 0, I_fa]
+
+
+def rolling_reaction_matrix(theta, p, B):
+    sin, cos = B.sin, B.cos
+    g = p[0]
+    m_c = p[1]
+    c_x = p[2]
+    c_y = p[3]
+    c_z = p[4]
+    I_cx = p[5]
+    I_cy = p[6]
+    I_cz = p[7]
+    m_f = p[8]
+    f_x = p[9]
+    f_y = p[10]
+    f_z = p[11]
+    I_fa = p[12]
+    I_ft = p[13]
+    r = p[14]
+    d = p[15]
+    m_w = p[16]
+    I_wa = p[17]
+    I_wt = p[18]
+    t0 = cos(theta)
+    t1 = sin(theta)
+    t2 = m_c*(c_x*t0 + c_z*t1)
+    t3 = m_f*(f_x*t0 + f_z*t1)
+    t4 = t2 + t3
+    t5 = t0*t1
+    t6 = I_fa*t1
+    t7 = I_wa/r
+    t8 = d*t7
+    return [0, t4, 0, 0, 0, 0, -t4, 0, 0, -I_cx*t5 + I_cz*t5 - I_ft*t5 + t0*t6 + t2*(c_x*t1 - c_z*t0) + t3*(f_x*t1 - f_z*t0), -c_y*t2 - f_y*t3, t6, t7, -t8, 0, 0, t7, t8, 0, 0]
+
+
+def dependent_mass_columns(theta, p, B):
+    sin, cos = B.sin, B.cos
+    g = p[0]
+    m_c = p[1]
+    c_x = p[2]
+    c_y = p[3]
+    c_z = p[4]
+    I_cx = p[5]
+    I_cy = p[6]
+    I_cz = p[7]
+    m_f = p[8]
+    f_x = p[9]
+    f_y = p[10]
+    f_z = p[11]
+    I_fa = p[12]
+    I_ft = p[13]
+    r = p[14]
+    d = p[15]
+    m_w = p[16]
+    I_wa = p[17]
+    I_wt = p[18]
+    t0 = sin(theta)
+    t1 = cos(theta)
+    return [0, 0, 0, m_c + m_f + 2*m_w, 0, 0, 0, 0, 0, m_c*(c_x*t0 - c_z*t1) + m_f*(f_x*t0 - f_z*t1), 0, 0, m_c*(c_x*t1 + c_z*t0) + m_f*(f_x*t1 + f_z*t0), 0, 0, 0, I_wa, I_wa, 0, 0, 0, 0, I_wa, 0, 0, 0, I_wa]
 
 
