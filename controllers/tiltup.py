@@ -1,0 +1,210 @@
+"""The tilt-up law: spin the flywheel up, then yaw the body so that gyroscopic precession lifts it.
+
+Frames and signs: plants/state.py (θ = 0 upright, +π/2 lying on the front face; Ω = ψ̇ > 0 turns
+the right wheel forward, ω_R − ω_L = 2dΩ/r).  Everything is batched over trials (leading axis n).
+
+Pitch model used for shaping (physics notes; eq. 22 plus the O-holding moment r m h Ω²):
+
+    J θ̈ = sinθ (m g h − H Ω + c Ω² cosθ),     H = I'₁ ω_f,   c = ΔI + r m h,   J = I₂ + I'₀
+
+Ω is the *actuator* of the pitch: the law asks for the pitch acceleration of a critically damped
+approach to a target angle θ_t near the upright (much as energy control swings up a pendulum, it
+arrives slowly instead of swinging through the upright at several rad/s):
+
+    a = −k_p (θ − θ_t) − k_d θ̇,     k_p = ω_n²,  k_d = 2 ζ ω_n
+
+and solves the pitch model for the yaw rate that gives it (the smaller root, so Ω stays on the
+lifting branch H Ω > m g h):
+
+    c cosθ Ω² − H Ω + (m g h − J a / sinθ) = 0
+
+clamped to the usable window [0, Ω_max] (Ω_max from the friction and motor limits,
+plants.reduced.yaw_rate_window) and with |sinθ| floored at sin θ_floor, where the lift authority
+vanishes.  The yaw rate is servoed by the differential wheel torque τ_d = (τ_R − τ_L)/2 with a PI
+loop on the yaw error plus the feed-forward of the yaw moment that the rising flywheel takes:
+
+    M_z = J_z(θ) (k_Ω e + k_i ∫e) + d/dt(H cosθ) + J_z'(θ) θ̇ Ω,    τ_d = r M_z / (2 d)
+
+with J_z(θ) = J_lying sin²θ + J_upright cos²θ the yaw inertia about the vertical through O and
+e = Ω_c − Ω.  (d/dt(H cosθ) = −H sinθ θ̇ at constant ω_f: as the body rises the flywheel's
+vertical momentum grows and the ground must supply it.)  The common-mode torque τ_c damps the drift
+of O (τ_c = −k_v v), and the flywheel motor holds ω_f at the nominal speed (a proportional speed
+servo at its torque limit).  Motor commands (τ_L, τ_R, τ_f) = (τ_c − τ_d, τ_c + τ_d, τ_f), clipped
+to the motor torque limits; the unclipped command is returned as well.
+
+The pure step is :func:`tiltup_step` (state = the yaw-error integral); :class:`TiltupLaw` is the
+stateful wrapper with the common ``reset``/``step`` protocol.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from plants.checks import InputError
+from plants.reduced import composite_inertias, yaw_rate_window
+from plants.vehicle import load_vehicle
+
+__all__ = ["TiltupSettings", "TiltupParams", "design_tiltup", "TiltupState", "tiltup_step", "TiltupLaw",
+           "flywheel_servo"]
+
+
+class TiltupError(InputError):
+    """Invalid tilt-up settings."""
+
+
+def _finite_positive(name, value, *, allow_zero=False):
+    ok = isinstance(value, (int, float)) and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        raise TiltupError(f"TiltupSettings.{name} = {value!r}: must be a finite number {'>= 0' if allow_zero else '> 0'}")
+
+
+@dataclass(frozen=True)
+class TiltupSettings:
+    """Tuning of the tilt-up law (SI units)."""
+    target_angle: float = math.radians(5.0)     #: rad, θ_t the approach aims at (inside the handover set)
+    natural_frequency: float = 3.0              #: rad/s, ω_n of the shaped pitch approach
+    damping: float = 1.0                        #: ζ of the shaped pitch approach (1 = critical)
+    sin_floor_angle: float = math.radians(3.0)  #: rad, |sinθ| floor where the gyroscopic lift vanishes
+    yaw_bandwidth: float = 20.0                 #: rad/s, k_Ω of the yaw-rate servo
+    yaw_integral_limit: float = 0.5             #: rad, anti-windup bound of ∫e dt
+    yaw_rate_margin: float = 0.9                #: Ω_max = margin × upper end of the usable window
+    drift_gain: float = 0.5                     #: N m per m/s, common-mode damping of O's drift
+    flywheel_gain: float = 0.05                 #: N m per rad/s, flywheel speed servo
+
+    def __post_init__(self):
+        for name in ("target_angle", "natural_frequency", "damping", "sin_floor_angle", "yaw_bandwidth",
+                     "yaw_integral_limit", "flywheel_gain"):
+            _finite_positive(name, getattr(self, name))
+        _finite_positive("drift_gain", self.drift_gain, allow_zero=True)
+        if not 0 < self.yaw_rate_margin <= 1:
+            raise TiltupError(f"TiltupSettings.yaw_rate_margin = {self.yaw_rate_margin!r}: must be in (0, 1]")
+        if not self.target_angle < math.radians(10.0):
+            raise TiltupError(f"TiltupSettings.target_angle = {self.target_angle!r} rad: must be below the 10° switch")
+
+
+@dataclass(frozen=True)
+class TiltupParams:
+    """Constants of the law for one vehicle (every number the firmware needs, SI)."""
+    J: float                    #: kg m², pitch inertia about the axle, I₂ + I'₀
+    mgh: float                  #: N m, m g h
+    c: float                    #: kg m², ΔI + r m h (yaw centrifugal + O-holding coefficient)
+    I_fly: float                #: kg m², I'₁, flywheel axial inertia
+    J_yaw_lying: float          #: kg m², yaw inertia about the vertical through O when lying
+    J_yaw_upright: float        #: kg m², yaw inertia about the vertical through O when upright
+    r_over_2d: float            #: 1, wheel radius / track width (τ_d = r M_z / 2d)
+    kp: float                   #: 1/s², ω_n²
+    kd: float                   #: 1/s, 2ζω_n
+    target_angle: float         #: rad
+    sin_floor: float            #: 1
+    yaw_rate_max: float         #: rad/s, Ω_max
+    k_yaw: float                #: 1/s
+    k_yaw_i: float              #: 1/s², k_Ω²/4 (critically damped PI)
+    yaw_integral_limit: float   #: rad
+    drift_gain: float           #: N m s/m
+    flywheel_gain: float        #: N m s/rad
+    flywheel_speed: float       #: rad/s, nominal ω_f
+    torque_limit: np.ndarray    #: (3,) N m, (left, right, flywheel)
+    dt: float                   #: s, control period
+
+
+def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> TiltupParams:
+    """Constants of the law from the vehicle file (composite inertias about O, usable yaw window)."""
+    v = load_vehicle(vehicle)
+    ci = composite_inertias(v)
+    w = v.wheels
+    J_up = ci.I3 + ci.I1p + 2 * (w.transverse_inertia + w.mass * w.half_track ** 2)
+    win = yaw_rate_window(v)
+    # A vehicle without a usable window (it cannot lift off) still gets a law: it yaws at the
+    # upper limit and the supervisor reports that it never arrives.
+    hi = win.hi if math.isfinite(win.hi) else win.limits.get("friction", 0.0)
+    kp = settings.natural_frequency ** 2
+    kd = 2 * settings.damping * settings.natural_frequency
+    return TiltupParams(J=ci.J, mgh=ci.mh * ci.g, c=ci.dI + ci.r * ci.mh, I_fly=ci.I1p,
+                        J_yaw_lying=ci.J_yaw_lying, J_yaw_upright=J_up, r_over_2d=ci.r / (2 * ci.d),
+                        kp=kp, kd=kd, target_angle=settings.target_angle,
+                        sin_floor=math.sin(settings.sin_floor_angle),
+                        yaw_rate_max=settings.yaw_rate_margin * hi, k_yaw=settings.yaw_bandwidth,
+                        k_yaw_i=settings.yaw_bandwidth ** 2 / 4, yaw_integral_limit=settings.yaw_integral_limit,
+                        drift_gain=settings.drift_gain, flywheel_gain=settings.flywheel_gain,
+                        flywheel_speed=v.flywheel.nominal_speed,
+                        torque_limit=np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit]),
+                        dt=v.control_period)
+
+
+def flywheel_servo(flywheel_speed, p: TiltupParams) -> np.ndarray:
+    """τ_f = clip(k_f (ω_f* − ω_f), ±τ_f,max): spin-up and speed hold (n,)."""
+    return np.clip(p.flywheel_gain * (p.flywheel_speed - flywheel_speed), -p.torque_limit[2], p.torque_limit[2])
+
+
+class TiltupState(NamedTuple):
+    yaw_integral: np.ndarray    #: (n,) rad, ∫(Ω_c − Ω) dt
+
+
+class TiltupOutput(NamedTuple):
+    command: np.ndarray         #: (n, 3) N m, clipped to the motor limits
+    unclipped: np.ndarray       #: (n, 3) N m
+    yaw_rate_command: np.ndarray  #: (n,) rad/s, Ω_c
+
+
+def yaw_rate_command(theta, theta_dot, flywheel_speed, p: TiltupParams) -> np.ndarray:
+    """Ω_c (n,) that gives the shaped pitch acceleration (module docstring)."""
+    H = p.I_fly * flywheel_speed
+    # a = −k_p (θ − θ_t) − k_d θ̇   (θ_t on the side the body lies on)
+    side = np.where(theta >= 0, 1.0, -1.0)
+    a = -p.kp * (theta - side * p.target_angle) - p.kd * theta_dot
+    sn = side * np.maximum(np.abs(np.sin(theta)), p.sin_floor)
+    # c cosθ Ω² − H Ω + M = 0,  M = m g h − J a / sinθ
+    M = p.mgh - p.J * a / sn
+    cc = p.c * np.cos(theta)
+    disc = H * H - 4 * cc * M
+    small = np.abs(cc) < 1e-12
+    safe_cc = np.where(small, 1.0, cc)
+    # Smaller root (H − √disc)/(2 c cosθ), written as 2M/(H + √disc) to stay finite as c cosθ → 0;
+    # with no real root the lift is at its maximum, Ω = H/(2 c cosθ).
+    root = 2 * M / (H + np.sqrt(np.maximum(disc, 0.0)))
+    om = np.where(disc >= 0, root, H / (2 * safe_cc))
+    om = np.where(small, M / np.maximum(H, 1e-12), om)
+    return np.clip(om, 0.0, p.yaw_rate_max)
+
+
+def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed, p: TiltupParams):
+    """Pure step of the law: ``(state, TiltupOutput)`` from the estimated state (each (n,), SI)."""
+    om_c = yaw_rate_command(theta, theta_dot, flywheel_speed, p)
+    e = om_c - yaw_rate
+    # ∫e ← clip(∫e + e Δt, ±limit)   (anti-windup)
+    integ = np.clip(state.yaw_integral + e * p.dt, -p.yaw_integral_limit, p.yaw_integral_limit)
+    s, c = np.sin(theta), np.cos(theta)
+    # J_z(θ) = J_lying sin²θ + J_upright cos²θ
+    Jz = p.J_yaw_lying * s * s + p.J_yaw_upright * c * c
+    dJz = 2 * s * c * (p.J_yaw_lying - p.J_yaw_upright)
+    H = p.I_fly * flywheel_speed
+    # M_z = J_z (k_Ω e + k_i ∫e) − H sinθ θ̇ + J_z' θ̇ Ω
+    Mz = Jz * (p.k_yaw * e + p.k_yaw_i * integ) - H * s * theta_dot + dJz * theta_dot * yaw_rate
+    # τ_d = r M_z / (2d);  τ_c = −k_v v
+    td = p.r_over_2d * Mz
+    tc = -p.drift_gain * forward_speed
+    tf = p.flywheel_gain * (p.flywheel_speed - flywheel_speed)
+    raw = np.stack([tc - td, tc + td, tf], axis=1)
+    cmd = np.clip(raw, -p.torque_limit, p.torque_limit)
+    return TiltupState(integ), TiltupOutput(cmd, raw, om_c)
+
+
+class TiltupLaw:
+    """Stateful wrapper of :func:`tiltup_step` with ``reset(n)`` / ``step(...)``."""
+
+    def __init__(self, params: TiltupParams):
+        self.params = params
+        self.state: TiltupState | None = None
+
+    def reset(self, n: int) -> None:
+        self.state = TiltupState(np.zeros(n))
+
+    def step(self, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed) -> TiltupOutput:
+        if self.state is None:
+            raise InputError("TiltupLaw.step: call reset(n) first")
+        self.state, out = tiltup_step(self.state, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed,
+                                      self.params)
+        return out

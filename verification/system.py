@@ -1,0 +1,97 @@
+"""Assemble the closed-loop system for a vehicle: plant block, estimator, supervisor, balance controller.
+
+One function, :func:`build_system`, follows the numbers from the vehicle file to the runtime
+blocks: the vehicle's composite inertias and yaw window give the tilt-up law
+(controllers/tiltup.py); the linearisations at the gain-schedule nodes give the LQR gains and the
+Lyapunov matrices (controllers/design.py, controllers/schedule.py); those give the verified
+handover set (controllers/handover.py); the IMU and encoder specs give the estimator
+(controllers/estimators.py).  :func:`controller_design` is cached per vehicle and settings, since a
+Monte Carlo campaign builds many systems for one design.
+"""
+from __future__ import annotations
+
+import enum
+import functools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.balance import MpcBalance, ScheduledLqr
+from controllers.estimators import TiltFilter, design_estimator, Estimator
+from controllers.handover import HandoverSet, design_handover_set
+from controllers.supervisor import HandoverRule, Supervisor, SupervisorSettings
+from controllers.tiltup import TiltupParams, TiltupSettings, design_tiltup
+from plants.checks import InputError
+from plants.multibody import PlantModel, PlantSettings
+from plants.sensors import ImuParams
+from plants.vehicle import Vehicle, load_vehicle
+from .closed_loop import ClosedLoop, LoopSettings, PlantBlock
+
+__all__ = ["ControllerKind", "ControllerDesign", "controller_design", "build_system"]
+
+
+class ControllerKind(enum.Enum):
+    LQR = "lqr"
+    MPC = "mpc"
+
+
+@dataclass(frozen=True)
+class ControllerDesign:
+    """Everything the runtime blocks need, designed once per vehicle."""
+    vehicle: Vehicle
+    balance: object            #: controllers.design.BalanceDesign (gains, schedule, S)
+    handover: HandoverSet
+    tiltup: TiltupParams
+
+
+def _schedule_models(vehicle, balance):
+    """(Ω, A, B, K, S, u_eq) at the schedule's yaw-rate nodes, flywheel at the nominal speed."""
+    from plants.linearise import linearise, operating_point
+    sch = balance.schedule
+    wf = vehicle.flywheel.nominal_speed
+    rows = []
+    for om in sch.yaw_rate:
+        K, x_eq, u_eq = sch.gain(np.array([om]), np.array([wf]))
+        S_ = sch.lyapunov(np.array([om]), np.array([wf]))[0]
+        lm = linearise(vehicle, operating_point(vehicle, float(om), wf), delay_samples=0)
+        rows.append((float(om), np.asarray(lm.discrete.A), np.asarray(lm.discrete.B), K[0], S_, u_eq[0]))
+    return rows
+
+
+@functools.lru_cache(maxsize=8)
+def _design_cached(v: Vehicle, tiltup: TiltupSettings, theta_max: float):
+    from controllers.design import design_balance
+    balance = design_balance(v)
+    u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
+    hs = design_handover_set(_schedule_models(v, balance), u_max=u_max, theta_max=theta_max)
+    return ControllerDesign(v, balance, hs, design_tiltup(v, tiltup))
+
+
+def controller_design(vehicle, *, tiltup: TiltupSettings = TiltupSettings(),
+                      theta_max: float = math.radians(10.0)) -> ControllerDesign:
+    v = load_vehicle(vehicle)
+    return _design_cached(v, tiltup, float(theta_max))
+
+
+def build_system(design: ControllerDesign, *, n: int = 1, model: PlantModel | None = None,
+                 controller: ControllerKind = ControllerKind.LQR,
+                 supervisor: SupervisorSettings = SupervisorSettings(),
+                 loop: LoopSettings = LoopSettings(), imu_params: ImuParams | None = None,
+                 tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True) -> ClosedLoop:
+    """The closed loop for ``n`` trials of ``design`` (``model``: per-trial plant parameters)."""
+    v = design.vehicle
+    model = PlantModel.from_vehicle(v, n) if model is None else model
+    if model.n != n:
+        raise InputError(f"model: describes {model.n} trials, n = {n}")
+    plant = PlantBlock(v, model, loop.plant, imu_params)
+    est = Estimator(design_estimator(v, tilt=tilt_filter, compensate=compensate))
+    sch = design.balance.schedule
+    if controller is ControllerKind.LQR:
+        bal = ScheduledLqr(sch, brake_rate=supervisor.brake_rate, dt=v.control_period)
+    else:
+        from controllers.mpc_runtime import mpc_factory
+        bal = MpcBalance(mpc_factory(v, design.balance), sch, brake_rate=supervisor.brake_rate,
+                         dt=v.control_period, yaw_nodes=sch.yaw_rate)
+    sup = Supervisor(supervisor, design.tiltup, bal, design.handover)
+    return ClosedLoop(plant, est, sup, loop)
