@@ -74,7 +74,7 @@ class SupervisorSettings:
     rest_rate: float = 0.2                       #: rad/s, |θ̂̇| below this counts as at rest
     fall_angle: float = math.radians(30.0)       #: rad, BALANCE → FALLEN beyond this
     lying_angle: float = math.radians(60.0)      #: rad, FALLEN → LYING beyond this (at rest)
-    dwell_s: float = 0.2                         #: s, minimum time in a mode before a guard may fire
+    dwell_s: float = 0.5                         #: s, minimum time in a mode before a guard may fire
     rest_dwell_s: float = 0.5                    #: s, at rest this long before FALLEN → LYING
     tilt_timeout_s: float = 8.0                  #: s, TILT_UP without a handover → FALLEN
     blend_s: float = 0.15                        #: s, command blend into BALANCE

@@ -88,7 +88,7 @@ __all__ = [
 
 BUILTIN_CAMPAIGNS = ("quick", "default")
 #: The closed-loop trial function used when a campaign names none (``trial_fn``): "module:function".
-DEFAULT_TRIAL_FN = "verification.closed_loop:simulate_trials"
+DEFAULT_TRIAL_FN = "verification.trial:simulate_trials"
 VEHICLE_HEADS = ("gravity", "chassis", "flywheel", "wheels", "motors", "ground", "imu", "encoders", "control")
 #: Simulation knobs that are not Vehicle fields but live under a vehicle head.
 KNOB_NAMES = ("control.delay_samples",)

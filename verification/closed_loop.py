@@ -46,7 +46,7 @@ __all__ = ["LoopSettings", "Push", "PlantBlock", "CommandDelay", "LoopLog", "Clo
 class LoopSettings:
     """Closed-loop run settings (SI)."""
     duration: float = 20.0                       #: s
-    delay_samples: int = 0                       #: whole control periods of command delay
+    delay_samples: int = 0                       #: whole control periods of command delay (all trials)
     plant: PlantSettings = field(default_factory=PlantSettings)
 
     def __post_init__(self):
@@ -76,8 +76,15 @@ class PeriodTruth(NamedTuple):
 class PlantBlock:
     """Plant + IMU + encoders at their own rates; ``step(command)`` advances one control period."""
 
-    def __init__(self, vehicle, model: PlantModel, settings: PlantSettings, imu_params: ImuParams | None = None):
+    def __init__(self, vehicle, model: PlantModel, settings: PlantSettings, imu_params: ImuParams | None = None, *,
+                 torque_scale=None, gyro_offset=None, accel_offset=None):
+        """``torque_scale`` (n,): motor torque-constant factor (applied = factor × command, before the
+        limits); ``gyro_offset``/``accel_offset`` (n, 3): fixed sensor biases added to the truth."""
         self.vehicle = vehicle
+        n = model.n
+        self.torque_scale = np.ones((n, 1)) if torque_scale is None else np.asarray(torque_scale, float).reshape(n, 1)
+        self.gyro_offset = np.zeros((n, 3)) if gyro_offset is None else np.asarray(gyro_offset, float).reshape(n, 3)
+        self.accel_offset = np.zeros((n, 3)) if accel_offset is None else np.asarray(accel_offset, float).reshape(n, 3)
         self.plant = Plant(model, settings)
         self.imu = Imu(imu_params if imu_params is not None else ImuParams.from_vehicle(vehicle))
         self.encoders = Encoders(vehicle)
@@ -101,6 +108,7 @@ class PlantBlock:
 
     def step(self, command):
         n = self.plant.model.n
+        command = command * self.torque_scale
         slipping = np.zeros(n, bool)
         applied = np.zeros((n, 3))
         power = np.zeros(n)
@@ -114,7 +122,7 @@ class PlantBlock:
             if (k + 1) % self.imu_every == 0:
                 xd, _ = self.plant.derivative(command)
                 w, f = imu_truth(self.plant.x, xd, self.position, self.g)
-                samples.append(self.imu.step(w, f))
+                samples.append(self.imu.step(w + self.gyro_offset, f + self.accel_offset))
         x = self.plant.x
         counts = self.encoders.step(x[:, [S.WL_ANG, S.WR_ANG]])
         sample = average_samples(samples, counts)
@@ -122,23 +130,30 @@ class PlantBlock:
 
 
 class CommandDelay:
-    """Zero-order hold with a delay of d whole periods (FIFO; d = 0 passes the command through)."""
+    """Zero-order hold with a per-trial delay of d_i whole periods (d_i = 0 passes the command through).
 
-    def __init__(self, delay_samples: int):
-        self.d = int(delay_samples)
-        self.buf = None
-        self.i = 0
+    A ring of the last D + 1 commands (D = max d_i); trial i gets u_{k − d_i} (zero before the start).
+    """
+
+    def __init__(self, delay_samples):
+        self.delay = np.atleast_1d(np.asarray(delay_samples, dtype=np.int64))
+        if np.any(self.delay < 0):
+            raise InputError(f"delay_samples = {delay_samples!r}: must be >= 0 control periods")
+        self.hist = None
+        self.k = 0
 
     def reset(self, n: int) -> None:
-        self.buf = np.zeros((max(self.d, 1), n, 3))
-        self.i = 0
+        self.d = np.broadcast_to(self.delay, (n,)).copy()
+        self.hist = np.zeros((int(self.d.max()) + 1, n, 3))
+        self.k = 0
 
     def step(self, command):
-        if self.d == 0:
-            return command
-        out = self.buf[self.i].copy()
-        self.buf[self.i] = command
-        self.i = (self.i + 1) % self.d
+        L = self.hist.shape[0]
+        self.hist[self.k % L] = command
+        out = self.hist[(self.k - self.d) % L, np.arange(self.d.shape[0])]
+        # before the start the history is zero (no command yet)
+        out = np.where((self.k - self.d >= 0)[:, None], out, 0.0)
+        self.k += 1
         return out
 
 
@@ -168,12 +183,13 @@ class LoopLog(NamedTuple):
 class ClosedLoop:
     """Plant block, estimator and supervisor wired at the firmware rate."""
 
-    def __init__(self, plant: PlantBlock, estimator, supervisor, settings: LoopSettings):
+    def __init__(self, plant: PlantBlock, estimator, supervisor, settings: LoopSettings, *, delay_samples=None):
         self.plant = plant
         self.estimator = estimator
         self.supervisor = supervisor
         self.settings = settings
-        self.delay = CommandDelay(settings.delay_samples)
+        # per-trial delays (n,) override the settings' common one
+        self.delay = CommandDelay(settings.delay_samples if delay_samples is None else delay_samples)
 
     def run(self, x0, rngs, *, push: Push | None = None, theta0=None) -> LoopLog:
         x0 = np.asarray(x0, float)

@@ -78,13 +78,20 @@ def build_system(design: ControllerDesign, *, n: int = 1, model: PlantModel | No
                  controller: ControllerKind = ControllerKind.LQR,
                  supervisor: SupervisorSettings = SupervisorSettings(),
                  loop: LoopSettings = LoopSettings(), imu_params: ImuParams | None = None,
-                 tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True) -> ClosedLoop:
-    """The closed loop for ``n`` trials of ``design`` (``model``: per-trial plant parameters)."""
+                 tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True, delay_samples=None,
+                 torque_scale=None, gyro_offset=None, accel_offset=None) -> ClosedLoop:
+    """The closed loop for ``n`` trials of ``design``.
+
+    ``model``: per-trial plant parameters (default: the design's vehicle n times); ``delay_samples``
+    (n,) per-trial command delays (default: ``loop.delay_samples``); ``torque_scale``, ``gyro_offset``,
+    ``accel_offset``: per-trial motor and sensor errors (verification/closed_loop.PlantBlock).
+    """
     v = design.vehicle
     model = PlantModel.from_vehicle(v, n) if model is None else model
     if model.n != n:
         raise InputError(f"model: describes {model.n} trials, n = {n}")
-    plant = PlantBlock(v, model, loop.plant, imu_params)
+    plant = PlantBlock(v, model, loop.plant, imu_params, torque_scale=torque_scale, gyro_offset=gyro_offset,
+                       accel_offset=accel_offset)
     est = Estimator(design_estimator(v, tilt=tilt_filter, compensate=compensate))
     sch = design.balance.schedule
     if controller is ControllerKind.LQR:
@@ -94,4 +101,30 @@ def build_system(design: ControllerDesign, *, n: int = 1, model: PlantModel | No
         bal = MpcBalance(mpc_factory(v, design.balance), sch, brake_rate=supervisor.brake_rate,
                          dt=v.control_period, yaw_nodes=sch.yaw_rate)
     sup = Supervisor(supervisor, design.tiltup, bal, design.handover)
-    return ClosedLoop(plant, est, sup, loop)
+    return ClosedLoop(plant, est, sup, loop, delay_samples=delay_samples)
+
+
+class SingleRun:
+    """Result of :func:`run_single`: the log, trial 0's metrics, mode timeline and handover details."""
+
+    def __init__(self, log, metrics, timeline, handover, design):
+        self.log, self.metrics, self.timeline, self.handover, self.design = log, metrics, timeline, handover, design
+
+
+def run_single(vehicle, *, controller: ControllerKind = ControllerKind.LQR, seed: int = 0,
+               supervisor: SupervisorSettings = SupervisorSettings(), loop: LoopSettings = LoopSettings(),
+               flywheel_speed: float = 0.0, push=None, requirements=None) -> SingleRun:
+    """One closed-loop run from lying at rest (flywheel at ``flywheel_speed`` rad/s), noise from ``seed``."""
+    from plants.scenario import resting_state
+    from plants.sensors import trial_generators
+    from .metrics import handover_details, mode_timeline, trial_metrics
+    from .requirements import Requirements
+    design = controller_design(vehicle)
+    v = design.vehicle
+    system = build_system(design, n=1, controller=controller, supervisor=supervisor, loop=loop)
+    x0 = resting_state(v, flywheel_speed=flywheel_speed)[None]
+    log = system.run(x0, trial_generators(seed, 1), push=push)
+    req = requirements if requirements is not None else Requirements()
+    m = trial_metrics(log, 0, req, torque_limit=v.motors.wheel.torque_limit,
+                      torque_rate_limit=supervisor.torque_rate_limit)
+    return SingleRun(log, m, mode_timeline(log, 0), handover_details(log, 0), design)
