@@ -164,8 +164,9 @@ class Supervisor:
         self.t_mode = np.where(changed, 0.0, self.t_mode + dt)
         # entering TILT_UP: fresh yaw integral; entering BALANCE: position reset, references held
         if np.any(changed & (new == Mode.TILT_UP)):
-            self.law.state = self.law.state._replace(
-                yaw_integral=np.where(changed & (new == Mode.TILT_UP), 0.0, self.law.state.yaw_integral))
+            fresh = changed & (new == Mode.TILT_UP)
+            self.law.state = self.law.state._replace(yaw_integral=np.where(fresh, 0.0, self.law.state.yaw_integral),
+                                                     pitch_integral=np.where(fresh, 0.0, self.law.state.pitch_integral))
         if np.any(handover):
             self.s_hat = np.where(handover, 0.0, self.s_hat)
             xb[:, 0] = self.s_hat

@@ -11,8 +11,11 @@ Pitch model used for shaping (physics notes; eq. 22 plus the O-holding moment r 
 approach to a target angle θ_t near the upright (much as energy control swings up a pendulum, it
 arrives slowly instead of swinging through the upright at several rad/s):
 
-    a = −k_p (θ − θ_t) − k_d θ̇,     k_p = ω_n²,  k_d = 2 ζ ω_n
+    a = −k_p e − k_d θ̇ − k_i ∫e dt,   e = θ − θ_t,   (k_d, k_p, k_i) = (3ω_n, 3ω_n², ω_n³)
 
+(a triple pole at −ω_n; the integral removes the droop left by a model error in m g h, e.g. a
+heavier body or the drift-damping torque, which otherwise stalls the approach tens of degrees
+short of the upright; it is clamped, and frozen while Ω_c is at a limit, against wind-up)
 and solves the pitch model for the yaw rate that gives it (the smaller root, so Ω stays on the
 lifting branch H Ω > m g h):
 
@@ -65,8 +68,8 @@ def _finite_positive(name, value, *, allow_zero=False):
 class TiltupSettings:
     """Tuning of the tilt-up law (SI units)."""
     target_angle: float = math.radians(5.0)     #: rad, θ_t the approach aims at (inside the handover set)
-    natural_frequency: float = 3.0              #: rad/s, ω_n of the shaped pitch approach
-    damping: float = 1.0                        #: ζ of the shaped pitch approach (1 = critical)
+    natural_frequency: float = 2.5              #: rad/s, ω_n of the shaped pitch approach (triple pole)
+    pitch_integral_limit: float = 0.5           #: rad s, anti-windup bound of ∫(θ − θ_t) dt
     sin_floor_angle: float = math.radians(3.0)  #: rad, |sinθ| floor where the gyroscopic lift vanishes
     yaw_bandwidth: float = 20.0                 #: rad/s, k_Ω of the yaw-rate servo
     yaw_integral_limit: float = 0.5             #: rad, anti-windup bound of ∫e dt
@@ -75,7 +78,7 @@ class TiltupSettings:
     flywheel_gain: float = 0.05                 #: N m per rad/s, flywheel speed servo
 
     def __post_init__(self):
-        for name in ("target_angle", "natural_frequency", "damping", "sin_floor_angle", "yaw_bandwidth",
+        for name in ("target_angle", "natural_frequency", "pitch_integral_limit", "sin_floor_angle", "yaw_bandwidth",
                      "yaw_integral_limit", "flywheel_gain"):
             _finite_positive(name, getattr(self, name))
         _finite_positive("drift_gain", self.drift_gain, allow_zero=True)
@@ -95,8 +98,10 @@ class TiltupParams:
     J_yaw_lying: float          #: kg m², yaw inertia about the vertical through O when lying
     J_yaw_upright: float        #: kg m², yaw inertia about the vertical through O when upright
     r_over_2d: float            #: 1, wheel radius / track width (τ_d = r M_z / 2d)
-    kp: float                   #: 1/s², ω_n²
-    kd: float                   #: 1/s, 2ζω_n
+    kp: float                   #: 1/s², 3ω_n²
+    kd: float                   #: 1/s, 3ω_n
+    ki: float                   #: 1/s³, ω_n³
+    pitch_integral_limit: float  #: rad s
     target_angle: float         #: rad
     sin_floor: float            #: 1
     yaw_rate_max: float         #: rad/s, Ω_max
@@ -120,11 +125,11 @@ def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> Tiltu
     # A vehicle without a usable window (it cannot lift off) still gets a law: it yaws at the
     # upper limit and the supervisor reports that it never arrives.
     hi = win.hi if math.isfinite(win.hi) else win.limits.get("friction", 0.0)
-    kp = settings.natural_frequency ** 2
-    kd = 2 * settings.damping * settings.natural_frequency
+    w = settings.natural_frequency
+    kp, kd, ki = 3 * w * w, 3 * w, w ** 3
     return TiltupParams(J=ci.J, mgh=ci.mh * ci.g, c=ci.dI + ci.r * ci.mh, I_fly=ci.I1p,
                         J_yaw_lying=ci.J_yaw_lying, J_yaw_upright=J_up, r_over_2d=ci.r / (2 * ci.d),
-                        kp=kp, kd=kd, target_angle=settings.target_angle,
+                        kp=kp, kd=kd, ki=ki, pitch_integral_limit=settings.pitch_integral_limit, target_angle=settings.target_angle,
                         sin_floor=math.sin(settings.sin_floor_angle),
                         yaw_rate_max=settings.yaw_rate_margin * hi, k_yaw=settings.yaw_bandwidth,
                         k_yaw_i=settings.yaw_bandwidth ** 2 / 4, yaw_integral_limit=settings.yaw_integral_limit,
@@ -141,6 +146,7 @@ def flywheel_servo(flywheel_speed, p: TiltupParams) -> np.ndarray:
 
 class TiltupState(NamedTuple):
     yaw_integral: np.ndarray    #: (n,) rad, ∫(Ω_c − Ω) dt
+    pitch_integral: np.ndarray  #: (n,) rad s, ∫(θ − θ_t) dt
 
 
 class TiltupOutput(NamedTuple):
@@ -149,12 +155,17 @@ class TiltupOutput(NamedTuple):
     yaw_rate_command: np.ndarray  #: (n,) rad/s, Ω_c
 
 
-def yaw_rate_command(theta, theta_dot, flywheel_speed, p: TiltupParams) -> np.ndarray:
-    """Ω_c (n,) that gives the shaped pitch acceleration (module docstring)."""
+def pitch_error(theta, p: TiltupParams) -> np.ndarray:
+    """e = θ − θ_t, with θ_t on the side the body lies on (rad)."""
+    return theta - np.where(theta >= 0, 1.0, -1.0) * p.target_angle
+
+
+def yaw_rate_command(theta, theta_dot, pitch_integral, flywheel_speed, p: TiltupParams) -> np.ndarray:
+    """Ω_c (n,) that gives the shaped pitch acceleration (module docstring), unclamped."""
     H = p.I_fly * flywheel_speed
-    # a = −k_p (θ − θ_t) − k_d θ̇   (θ_t on the side the body lies on)
     side = np.where(theta >= 0, 1.0, -1.0)
-    a = -p.kp * (theta - side * p.target_angle) - p.kd * theta_dot
+    # a = −k_p e − k_d θ̇ − k_i ∫e
+    a = -p.kp * pitch_error(theta, p) - p.kd * theta_dot - p.ki * pitch_integral
     sn = side * np.maximum(np.abs(np.sin(theta)), p.sin_floor)
     # c cosθ Ω² − H Ω + M = 0,  M = m g h − J a / sinθ
     M = p.mgh - p.J * a / sn
@@ -166,13 +177,17 @@ def yaw_rate_command(theta, theta_dot, flywheel_speed, p: TiltupParams) -> np.nd
     # with no real root the lift is at its maximum, Ω = H/(2 c cosθ).
     root = 2 * M / (H + np.sqrt(np.maximum(disc, 0.0)))
     om = np.where(disc >= 0, root, H / (2 * safe_cc))
-    om = np.where(small, M / np.maximum(H, 1e-12), om)
-    return np.clip(om, 0.0, p.yaw_rate_max)
+    return np.where(small, M / np.maximum(H, 1e-12), om)
 
 
 def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed, p: TiltupParams):
     """Pure step of the law: ``(state, TiltupOutput)`` from the estimated state (each (n,), SI)."""
-    om_c = yaw_rate_command(theta, theta_dot, flywheel_speed, p)
+    om_raw = yaw_rate_command(theta, theta_dot, state.pitch_integral, flywheel_speed, p)
+    om_c = np.clip(om_raw, 0.0, p.yaw_rate_max)
+    # ∫(θ − θ_t) ← clip(∫ + e Δt, ±limit), frozen while Ω_c is at a limit (conditional integration)
+    free = om_raw == om_c
+    pint = np.clip(state.pitch_integral + np.where(free, pitch_error(theta, p) * p.dt, 0.0),
+                   -p.pitch_integral_limit, p.pitch_integral_limit)
     e = om_c - yaw_rate
     # ∫e ← clip(∫e + e Δt, ±limit)   (anti-windup)
     integ = np.clip(state.yaw_integral + e * p.dt, -p.yaw_integral_limit, p.yaw_integral_limit)
@@ -189,7 +204,7 @@ def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, f
     tf = p.flywheel_gain * (p.flywheel_speed - flywheel_speed)
     raw = np.stack([tc - td, tc + td, tf], axis=1)
     cmd = np.clip(raw, -p.torque_limit, p.torque_limit)
-    return TiltupState(integ), TiltupOutput(cmd, raw, om_c)
+    return TiltupState(integ, pint), TiltupOutput(cmd, raw, om_c)
 
 
 class TiltupLaw:
@@ -200,7 +215,7 @@ class TiltupLaw:
         self.state: TiltupState | None = None
 
     def reset(self, n: int) -> None:
-        self.state = TiltupState(np.zeros(n))
+        self.state = TiltupState(np.zeros(n), np.zeros(n))
 
     def step(self, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed) -> TiltupOutput:
         if self.state is None:
