@@ -61,6 +61,7 @@ from scipy.linalg import solve_discrete_are
 from plants.checks import InputError, as_array
 from plants.reduced import composite_inertias
 from plants.sensors import ControlSample, ImuParams, SensorRecord, imu_per_control
+from plants.state import THETA
 from plants.vehicle import load_vehicle
 
 
@@ -103,10 +104,21 @@ class FrontEndDesign:
     accel_coeff: float                 #: 1, low-pass coefficient c_v on the differenced forward speed
     alpha_cutoff: float                #: Hz, the cut-off c_α was derived from
     accel_cutoff: float                #: Hz, the cut-off c_v was derived from
+    still_rate: float = 0.1            #: rad/s, bound on |ω| for "quiet" (above the turn-on bias)
+    still_accel: float = 0.3           #: m/s², bound on | |f_c| − g | for "quiet"
+    still_rate_dev: float = 0.025      #: rad/s, bound on |ω − ω̄| (ω̄: slow mean) for "quiet"
+    still_accel_dev: float = 0.3       #: m/s², bound on |f − f̄| for "quiet"
+    still_mean_coeff: float = 0.0063   #: 1, low-pass coefficient c_s of the means ω̄, f̄
+    still_steps: int = 125             #: control steps of continuous quiet before the body counts as still
 
     def __post_init__(self):
-        for name in ("dt", "gravity", "wheel_radius", "reject_threshold", "alpha_cutoff", "accel_cutoff"):
+        for name in ("dt", "gravity", "wheel_radius", "reject_threshold", "alpha_cutoff", "accel_cutoff",
+                     "still_rate", "still_accel", "still_rate_dev", "still_accel_dev"):
             _positive(f"FrontEndDesign.{name}", getattr(self, name))
+        if not 0 < self.still_mean_coeff <= 1:
+            raise InputError(f"FrontEndDesign.still_mean_coeff = {self.still_mean_coeff!r}: must be in (0, 1]")
+        if isinstance(self.still_steps, bool) or not isinstance(self.still_steps, int) or self.still_steps < 1:
+            raise InputError(f"FrontEndDesign.still_steps = {self.still_steps!r}: must be an integer >= 1")
         for name in ("alpha_coeff", "accel_coeff"):
             c = getattr(self, name)
             if not 0 < c <= 1:
@@ -119,11 +131,31 @@ class FrontEndDesign:
 
 def design_front_end(vehicle, *, compensate: bool = True, encoder_accel: bool = False, reject: bool = True,
                      reject_threshold: float = 1.0, alpha_cutoff: float = 50.0,
-                     accel_cutoff: float = 10.0) -> FrontEndDesign:
-    """Front end for ``vehicle``: thresholds in m/s², cut-offs in Hz."""
+                     accel_cutoff: float = 10.0, still_rate: float = 0.1, still_accel: float = 0.3,
+                     still_dev_sigmas: float = 6.0, still_mean_time: float = 0.3, still_time: float = 0.25,
+                     imu_params: ImuParams | None = None) -> FrontEndDesign:
+    """Front end for ``vehicle``: thresholds in m/s², rates in rad/s, cut-offs in Hz, times in s.
+
+    Rest detector ("still": the accelerometer sees gravity alone).  A sample is quiet when
+    |ω| < ``still_rate`` (a level bound, above the unestimated x/z turn-on bias, |b| ≈ 4 σ_on
+    = 0.035 rad/s at 99.9 %), | |f_c| − g | < ``still_accel``, and the deviations of ω and f
+    from their slow means (time constant ``still_mean_time``) stay below ``still_dev_sigmas``
+    times the per-axis noise of one control sample (σ = N √f_s / √k; 6σ on the 3-axis norm is
+    beyond its 99.99 % quantile, 4.6σ): the deviations see an oscillation whatever the biases.
+    ``still_time`` of continuous quiet makes the body still; one loud sample ends it.
+    """
     v = load_vehicle(vehicle)
     dt = v.control_period
+    ip = imu_params if imu_params is not None else ImuParams.from_vehicle(v)
+    k = imu_per_control(v)
+    sig = _positive("still_dev_sigmas", still_dev_sigmas)
+    steps = int(round(_positive("still_time", still_time) / dt))
     return FrontEndDesign(
+        still_rate=_positive("still_rate", still_rate), still_accel=_positive("still_accel", still_accel),
+        still_rate_dev=sig * ip.scalar("gyro_noise_density") * math.sqrt(ip.rate / k),
+        still_accel_dev=sig * ip.scalar("accel_noise_density") * math.sqrt(ip.rate / k),
+        still_mean_coeff=1.0 - math.exp(-dt / _positive("still_mean_time", still_mean_time)),
+        still_steps=max(1, steps),
         dt=dt, gravity=v.gravity, lever_arm=tuple(v.imu.position), wheel_radius=v.wheels.radius,
         compensate=bool(compensate), encoder_accel=bool(encoder_accel), reject=bool(reject),
         reject_threshold=_positive("reject_threshold", reject_threshold),
@@ -138,11 +170,15 @@ class FrontEndState(NamedTuple):
     prev_speed: np.ndarray    #: (n,) m/s, last forward-speed estimate
     fwd_accel: np.ndarray     #: (n,) m/s², low-passed v̇
     primed: np.ndarray        #: (n,) bool, a previous sample exists
+    quiet_steps: np.ndarray   #: (n,) int, consecutive quiet steps, capped at still_steps
+    mean_gyro: np.ndarray     #: (n, 3) rad/s, slow mean ω̄ of the bias-corrected gyro
+    mean_accel: np.ndarray    #: (n, 3) m/s², slow mean f̄ of the accelerometer
 
 
 def front_end_initial(n: int) -> FrontEndState:
     z3, z = np.zeros((n, 3)), np.zeros(n)
-    return FrontEndState(z3, z3.copy(), z, z.copy(), np.zeros(n, bool))
+    return FrontEndState(z3, z3.copy(), z, z.copy(), np.zeros(n, bool), np.zeros(n, np.int64), z3.copy(),
+                         z3.copy())
 
 
 class TiltMeasurement(NamedTuple):
@@ -150,12 +186,14 @@ class TiltMeasurement(NamedTuple):
     force: np.ndarray          #: (n, 3) m/s², the (compensated) specific force used
     magnitude_error: np.ndarray  #: (n,) m/s², |f_c| − g
     rejected: np.ndarray       #: (n,) bool
+    still: np.ndarray          #: (n,) bool, quiet for still_steps control steps in a row
+    rate_norm: np.ndarray      #: (n,) rad/s, |ω| of the bias-corrected gyro
 
 
 def front_end_step(state: FrontEndState, gyro, accel, forward_speed, theta_prior, accel_saturated,
-                   design: FrontEndDesign):
+                   gyro_saturated, design: FrontEndDesign):
     """Pure front-end step.  gyro: (n, 3) bias-corrected rad/s; accel (n, 3) m/s²;
-    forward_speed, theta_prior (n,) m/s, rad; accel_saturated (n,) bool."""
+    forward_speed, theta_prior (n,) m/s, rad; accel_saturated, gyro_saturated (n,) bool."""
     d = design
     p = np.asarray(d.lever_arm)
     primed = state.primed
@@ -179,39 +217,72 @@ def front_end_step(state: FrontEndState, gyro, accel, forward_speed, theta_prior
     theta = np.arctan2(-f[:, 0], f[:, 2])
     # e_g = √(f_x² + f_y² + f_z²) − g
     mag_err = np.sqrt(np.sum(f * f, axis=1)) - d.gravity
+    gsat = np.asarray(gyro_saturated, bool)
+    # rejected = accel clipped  or  (reject and |e_g| > e_max)  or  (compensate and gyro clipped:
+    # a clipped rate makes a_rot wrong)
     rejected = np.asarray(accel_saturated, bool).copy()
     if d.reject:
         rejected |= np.abs(mag_err) > d.reject_threshold
-    new = FrontEndState(gyro.copy(), alpha, np.asarray(forward_speed, float).copy(), fwd, np.ones_like(primed))
-    return new, TiltMeasurement(theta, f, mag_err, rejected)
+    if d.compensate:
+        rejected |= gsat
+    # slow means (first sample: ω̄ = ω, f̄ = f):  ω̄ ← ω̄ + c_s (ω − ω̄) ;  f̄ ← f̄ + c_s (f − f̄)
+    mg = np.where(primed[:, None], state.mean_gyro + d.still_mean_coeff * (gyro - state.mean_gyro), gyro)
+    ma = np.where(primed[:, None], state.mean_accel + d.still_mean_coeff * (accel - state.mean_accel), accel)
+    dg, da = gyro - mg, accel - ma
+    # |ω| = √(ω_x² + ω_y² + ω_z²)
+    rate_norm = np.sqrt(np.sum(gyro * gyro, axis=1))
+    # quiet = |ω| < ω_still  and  |e_g| < e_still  and  |ω − ω̄| < δω  and  |f − f̄| < δf  and not rejected
+    quiet = ((rate_norm < d.still_rate) & (np.abs(mag_err) < d.still_accel)
+             & (np.sqrt(np.sum(dg * dg, axis=1)) < d.still_rate_dev)
+             & (np.sqrt(np.sum(da * da, axis=1)) < d.still_accel_dev) & ~rejected)
+    # n_q = quiet ? min(n_q + 1, N_still) : 0 ;  still = (n_q ≥ N_still)
+    count = np.where(quiet, np.minimum(state.quiet_steps + 1, d.still_steps), 0)
+    still = count >= d.still_steps
+    new = FrontEndState(gyro.copy(), alpha, np.asarray(forward_speed, float).copy(), fwd, np.ones_like(primed),
+                        count, mg, ma)
+    return new, TiltMeasurement(theta, f, mag_err, rejected, still, rate_norm)
 
 
 # --- 2a. complementary filter ------------------------------------------------------------
 
 @dataclass(frozen=True)
 class ComplementaryDesign:
-    """Second-order complementary filter with gyro-bias integrator."""
-    dt: float            #: s
-    crossover: float     #: Hz, natural frequency f_c of the accel/gyro split
-    damping: float       #: 1, ζ
-    k_theta: float       #: 1, per-step tilt correction gain 2ζω_cΔt
-    k_bias: float        #: rad/s per rad, per-step bias gain ω_c²Δt
+    """Second-order complementary filter with gyro-bias integrator; one gain pair at rest, one moving."""
+    dt: float              #: s
+    crossover: float       #: Hz, natural frequency f_c of the accel/gyro split while moving
+    damping: float         #: 1, ζ
+    k_theta: float         #: 1, per-step tilt correction gain 2ζω_cΔt (moving)
+    k_bias: float          #: rad/s per rad, per-step bias gain ω_c²Δt (moving)
+    crossover_still: float  #: Hz, f_c while the front end reports the body still
+    k_theta_still: float   #: 1, 2ζω_sΔt
+    k_bias_still: float    #: rad/s per rad, ω_s²Δt
 
     def __post_init__(self):
-        for name in ("dt", "crossover", "damping", "k_theta", "k_bias"):
+        for name in ("dt", "crossover", "damping", "k_theta", "k_bias", "crossover_still", "k_theta_still",
+                     "k_bias_still"):
             _positive(f"ComplementaryDesign.{name}", getattr(self, name))
-        if self.k_theta >= 1:
-            raise InputError(f"ComplementaryDesign.k_theta = {self.k_theta}: must be < 1 (crossover too high)")
+        for name in ("k_theta", "k_theta_still"):
+            if getattr(self, name) >= 1:
+                raise InputError(f"ComplementaryDesign.{name} = {getattr(self, name)}: must be < 1 (crossover too high)")
 
 
-def design_complementary(vehicle, *, crossover: float = 0.1, damping: float = 1.0) -> ComplementaryDesign:
-    """k_θ = 2ζω_cΔt, k_b = ω_c²Δt with ω_c = 2π·crossover (Hz)."""
+def design_complementary(vehicle, *, crossover: float = 0.05, crossover_still: float = 0.5,
+                         damping: float = 1.0) -> ComplementaryDesign:
+    """k_θ = 2ζω_cΔt, k_b = ω_c²Δt with ω_c = 2π·crossover (Hz); the same at rest with crossover_still.
+
+    At rest the accelerometer sees gravity alone, so a fast split (0.5 Hz) calibrates the bias
+    in about a second; moving, the acceleration of O (which nothing here measures reliably:
+    the wheels slip during tilt-up) is what the accelerometer mostly adds, so the split is
+    slow and the gyro, whose bias was calibrated at rest, carries the pitch.
+    """
     v = load_vehicle(vehicle)
     dt = v.control_period
     wc = 2 * math.pi * _positive("crossover", crossover)
+    ws = 2 * math.pi * _positive("crossover_still", crossover_still)
     z = _positive("damping", damping)
     return ComplementaryDesign(dt=dt, crossover=float(crossover), damping=z, k_theta=2 * z * wc * dt,
-                               k_bias=wc * wc * dt)
+                               k_bias=wc * wc * dt, crossover_still=float(crossover_still),
+                               k_theta_still=2 * z * ws * dt, k_bias_still=ws * ws * dt)
 
 
 class CfState(NamedTuple):
@@ -225,8 +296,11 @@ def cf_initial(n: int, theta0, bias0=0.0) -> CfState:
     return CfState(th, np.broadcast_to(np.asarray(bias0, float), (n,)).copy(), np.zeros(n))
 
 
-def cf_step(state: CfState, gyro_y, gyro_saturated, theta_acc, accel_ok, design: ComplementaryDesign):
-    """Pure complementary-filter step; returns (state, (θ, θ̇, b)) in rad, rad/s, rad/s."""
+def cf_step(state: CfState, gyro_y, gyro_saturated, theta_acc, accel_ok, still, design: ComplementaryDesign):
+    """Pure complementary-filter step; returns (state, (θ, θ̇, b)) in rad, rad/s, rad/s.
+
+    gyro_y, theta_acc: (n,) rad/s, rad; gyro_saturated, accel_ok, still: (n,) bool.
+    """
     d = design
     # ω = ω_y, or the last unsaturated ω_y while the gyro is at a rail
     rate = np.where(gyro_saturated, state.last_rate, gyro_y)
@@ -234,10 +308,13 @@ def cf_step(state: CfState, gyro_y, gyro_saturated, theta_acc, accel_ok, design:
     th_p = state.theta + d.dt * (rate - state.bias)
     # e = wrap(θ_acc − θ⁻) if the accelerometer is accepted, else 0
     e = np.where(accel_ok, _wrap(theta_acc - th_p), 0.0)
+    # (k_θ, k_b) = still ? (k_θs, k_bs) : (k_θm, k_bm)
+    k_th = np.where(still, d.k_theta_still, d.k_theta)
+    k_b = np.where(still, d.k_bias_still, d.k_bias)
     # θ = θ⁻ + k_θ e
-    th = th_p + d.k_theta * e
+    th = th_p + k_th * e
     # b = b − k_b e
-    b = state.bias - d.k_bias * e
+    b = state.bias - k_b * e
     # θ̇ = ω − b
     thd = rate - b
     return CfState(th, b, rate), (th, thd, b)
@@ -256,26 +333,40 @@ class KalmanDesign:
     F: np.ndarray              #: (3, 3) state transition
     Q: np.ndarray              #: (3, 3) process noise covariance per step (rad², rad²/s², ...)
     R_gyro: float              #: (rad/s)², gyro-y measurement variance per control sample
-    R_accel: float             #: rad², accelerometer-tilt measurement variance
+    R_accel_still: float       #: rad², accelerometer-tilt variance at rest (sensor noise only)
     P0: np.ndarray             #: (3, 3) initial covariance
     pitch_accel_psd: float     #: (rad/s²)²/Hz, q_θ̈
     bias_psd: float            #: rad²/s³, q_b
-    K_ss: np.ndarray = field(default=None)   #: (3, 2) steady-state gain, columns (gyro, accel)
-    P_ss: np.ndarray = field(default=None)   #: (3, 3) steady-state posterior covariance
-    P_ss_prior: np.ndarray = field(default=None)  #: (3, 3) steady-state prior covariance
-    bandwidth: float = field(default=float("nan"))  #: Hz, −3 dB frequency of θ_acc → θ̂ (steady state)
+    gravity: float             #: m/s²
+    unmodelled_accel: float = 0.0           #: m/s², σ_u0: unmodelled acceleration while moving, at |ω| = 0
+    unmodelled_accel_per_rate: float = 0.0  #: m/s² per rad/s, κ: its growth with |ω|
+    # Derived in __post_init__ (steady state of the filter with both updates every step):
+    R_accel: float = field(default=float("nan"), init=False)  #: rad², moving at |ω| = 0: R_still + (σ_u0/g)²
+    K_ss: np.ndarray = field(default=None, init=False)        #: (3, 2) gain, columns (gyro, accel), moving
+    P_ss: np.ndarray = field(default=None, init=False)        #: (3, 3) posterior covariance, moving
+    P_ss_prior: np.ndarray = field(default=None, init=False)  #: (3, 3) prior covariance (DARE), moving
+    bandwidth: float = field(default=float("nan"), init=False)  #: Hz, −3 dB of θ_acc → θ̂, moving
+    K_ss_still: np.ndarray = field(default=None, init=False)  #: (3, 2) gain at rest
+    P_ss_still: np.ndarray = field(default=None, init=False)  #: (3, 3) posterior covariance at rest
+    bandwidth_still: float = field(default=float("nan"), init=False)  #: Hz, −3 dB at rest
 
     def __post_init__(self):
-        for name in ("dt", "R_gyro", "R_accel", "pitch_accel_psd", "bias_psd"):
+        for name in ("dt", "R_gyro", "R_accel_still", "pitch_accel_psd", "bias_psd", "gravity"):
             _positive(f"KalmanDesign.{name}", getattr(self, name))
+        for name in ("unmodelled_accel", "unmodelled_accel_per_rate"):
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
+                raise InputError(f"KalmanDesign.{name} = {val!r}: must be a finite number >= 0")
+        object.__setattr__(self, "R_accel", self.R_accel_still + (self.unmodelled_accel / self.gravity) ** 2)
         for name, shape in (("F", (3, 3)), ("Q", (3, 3)), ("P0", (3, 3))):
             object.__setattr__(self, name, _ro(as_array(getattr(self, name), f"KalmanDesign.{name}", shape)))
-        if self.K_ss is None:
-            K, P_post, P_prior = _steady_state(self.F, self.Q, self.R_gyro, self.R_accel)
-            object.__setattr__(self, "K_ss", _ro(K))
-            object.__setattr__(self, "P_ss", _ro(P_post))
-            object.__setattr__(self, "P_ss_prior", _ro(P_prior))
-            object.__setattr__(self, "bandwidth", _kf_bandwidth(self.F, K, self.dt))
+        for suffix, r_a in (("", self.R_accel), ("_still", self.R_accel_still)):
+            K, P_post, P_prior = _steady_state(self.F, self.Q, self.R_gyro, r_a)
+            object.__setattr__(self, "K_ss" + suffix, _ro(K))
+            object.__setattr__(self, "P_ss" + suffix, _ro(P_post))
+            if not suffix:
+                object.__setattr__(self, "P_ss_prior", _ro(P_prior))
+            object.__setattr__(self, "bandwidth" + suffix, _kf_bandwidth(self.F, K, self.dt))
 
 
 def _steady_state(F, Q, r_g, r_a):
@@ -302,16 +393,22 @@ def _kf_bandwidth(F, K, dt):
 
 
 def design_kalman(vehicle, *, imu_params: ImuParams | None = None, pitch_accel_psd: float = 10.0,
-                  bias_psd: float | None = None, unmodelled_accel: float = 0.0,
-                  front_end: FrontEndDesign | None = None, initial_theta_std: float = math.radians(5.0),
+                  bias_psd: float | None = None, unmodelled_accel: float = 0.5,
+                  unmodelled_accel_per_rate: float = 1.0, front_end: FrontEndDesign | None = None, initial_theta_std: float = math.radians(5.0),
                   initial_rate_std: float = 0.1, initial_bias_std: float | None = None) -> KalmanDesign:
     """The pitch Kalman filter for ``vehicle`` from its IMU noise budget.
 
     R_gyro = (N_g² f_s + lsb²/12) / k for k IMU samples per control period.
-    R_accel = (N_a² f_s / k + σ_α² |p|² + σ_u²) / g², where σ_α² = R_gyro · 2c²/((2 − c)Δt²) is the
-    variance of the low-passed differenced gyro used by the compensation (0 if the front end does
-    not compensate) and σ_u = ``unmodelled_accel`` (m/s²) stands for accelerations nothing
-    compensates (a_O).  q_θ̈ (``pitch_accel_psd``, (rad/s²)²/Hz) is large so θ̇ follows the gyro
+    R_accel_still = (N_a² f_s / k + lsb_a²/12 / k + σ_α² |p|²) / g² at rest, where
+    σ_α² = R_gyro · 2c²/((2 − c)Δt²) is the variance of the low-passed differenced gyro used by the
+    compensation (0 if the front end does not compensate).  Moving, the accelerometer also sees
+    the acceleration of O, which nothing here measures (the encoders would, but the wheels slip
+    during tilt-up): it enters as σ_u = σ_u0 + κ |ω| (``unmodelled_accel`` m/s²,
+    ``unmodelled_accel_per_rate`` m/s² per rad/s), R_a = R_accel_still + (σ_u/g)²
+    (:func:`accel_variance`).  On the multibody tilt-up of the reference vehicle O accelerates at
+    1.5 m/s² RMS (3.2 m/s² peak) while |ω| is 3–5 rad/s, so κ = 1 m/s² per rad/s; while
+    balancing, |ω| ≈ 0.2 rad/s and σ_u0 = 0.5 m/s² lets the accelerometer hold the long-term
+    pitch.  q_θ̈ (``pitch_accel_psd``, (rad/s²)²/Hz) is large so θ̇ follows the gyro
     (gain ≈ 1) rather than lagging it; q_b defaults to the IMU model's bias-drift PSD.
 
     The state θ̇ is the *mean* pitch rate over the last control period (what the averaged
@@ -327,21 +424,31 @@ def design_kalman(vehicle, *, imu_params: ImuParams | None = None, pitch_accel_p
     ip = imu_params if imu_params is not None else ImuParams.from_vehicle(v)
     k = imu_per_control(v)
     dt = v.control_period
-    r_g = (ip.gyro_sample_std ** 2 + ip.gyro_lsb ** 2 / 12) / k
-    var_a = ip.accel_sample_std ** 2 / k + ip.accel_lsb ** 2 / 12 / k + float(unmodelled_accel) ** 2
+    n_g, n_a = ip.scalar("gyro_noise_density"), ip.scalar("accel_noise_density")
+    # R_g = (N_g² f_s + lsb_g²/12) / k
+    r_g = (n_g ** 2 * ip.rate + ip.gyro_lsb ** 2 / 12) / k
+    # σ_a² = (N_a² f_s + lsb_a²/12) / k  [+ σ_α² |p|² when compensating]
+    var_a = (n_a ** 2 * ip.rate + ip.accel_lsb ** 2 / 12) / k
     if front_end is not None and front_end.compensate:
         c = front_end.alpha_coeff
         var_alpha = r_g * 2 * c * c / ((2 - c) * dt * dt)
         var_a += var_alpha * float(np.sum(np.square(front_end.lever_arm)))
-    r_a = var_a / v.gravity ** 2
-    q_b = ip.gyro_bias_psd if bias_psd is None else _positive("bias_psd", bias_psd)
+    r_a_still = var_a / v.gravity ** 2
+    if bias_psd is None:
+        q_b = (ip.scalar("gyro_rate_random_walk") ** 2
+               + 2 * ip.scalar("gyro_bias_instability") ** 2 / ip.scalar("gyro_bias_correlation_time"))
+    else:
+        q_b = _positive("bias_psd", bias_psd)
     q_acc = _positive("pitch_accel_psd", pitch_accel_psd)
     F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     G = np.array([dt, 1.0, 0.0])
     Q = q_acc * dt * np.outer(G, G) + np.diag([0.0, 0.0, q_b * dt])
-    b0 = ip.gyro_turn_on_bias if initial_bias_std is None else float(initial_bias_std)
-    P0 = np.diag([initial_theta_std ** 2, initial_rate_std ** 2, max(b0, 1e-6) ** 2])
-    return KalmanDesign(dt=dt, F=F, Q=Q, R_gyro=r_g, R_accel=r_a, P0=P0, pitch_accel_psd=q_acc, bias_psd=q_b)
+    b0 = ip.scalar("gyro_turn_on_bias") if initial_bias_std is None else float(initial_bias_std)
+    P0 = np.diag([_positive("initial_theta_std", initial_theta_std) ** 2,
+                  _positive("initial_rate_std", initial_rate_std) ** 2, max(b0, 1e-6) ** 2])
+    return KalmanDesign(dt=dt, F=F, Q=Q, R_gyro=r_g, R_accel_still=r_a_still, P0=P0, pitch_accel_psd=q_acc,
+                        bias_psd=q_b, gravity=v.gravity, unmodelled_accel=float(unmodelled_accel),
+                        unmodelled_accel_per_rate=float(unmodelled_accel_per_rate))
 
 
 class KfState(NamedTuple):
@@ -369,12 +476,25 @@ def _scalar_update(x, P, z, h, r, ok, wrap):
     xn = x + k * y[:, None]
     # P = (I − k h) P (I − k h)ᵀ + r k kᵀ   (Joseph form)
     IKH = np.eye(3)[None] - k[:, :, None] * h[None, None, :]
-    Pn = IKH @ P @ np.swapaxes(IKH, 1, 2) + r * k[:, :, None] * k[:, None, :]
+    Pn = IKH @ P @ np.swapaxes(IKH, 1, 2) + np.reshape(r, (-1, 1, 1)) * k[:, :, None] * k[:, None, :]
     return np.where(ok[:, None], xn, x), np.where(ok[:, None, None], Pn, P)
 
 
-def kf_step(state: KfState, gyro_y, gyro_ok, theta_acc, accel_ok, design: KalmanDesign):
-    """Pure Kalman step; returns (state, (θ, θ̇, b))."""
+def accel_variance(still, rate_norm, design: KalmanDesign) -> np.ndarray:
+    """(n,) rad², variance of this step's accelerometer tilt (still: (n,) bool; rate_norm (n,) rad/s)."""
+    d = design
+    # r_a = R_a,still                                  when still
+    #     = R_a,still + ((σ_u0 + κ |ω|) / g)²           otherwise
+    s_u = (d.unmodelled_accel + d.unmodelled_accel_per_rate * np.asarray(rate_norm, float)) / d.gravity
+    return np.where(np.asarray(still, bool), d.R_accel_still, d.R_accel_still + s_u * s_u)
+
+
+def kf_step(state: KfState, gyro_y, gyro_ok, theta_acc, accel_ok, r_accel, design: KalmanDesign):
+    """Pure Kalman step; returns (state, (θ, θ̇, b)).
+
+    gyro_y, theta_acc: (n,) rad/s, rad; gyro_ok, accel_ok: (n,) bool; r_accel: (n,) rad², this
+    step's accelerometer-tilt variance (:func:`accel_variance`).
+    """
     F, Q = design.F, design.Q
     # x⁻ = F x
     x = state.x @ F.T
@@ -382,30 +502,44 @@ def kf_step(state: KfState, gyro_y, gyro_ok, theta_acc, accel_ok, design: Kalman
     P = F[None] @ state.P @ F.T[None] + Q[None]
     # gyro update (skipped while the gyro is saturated)
     x, P = _scalar_update(x, P, gyro_y, np.asarray(H_GYRO), design.R_gyro, np.asarray(gyro_ok, bool), False)
-    # accelerometer-tilt update (skipped when rejected)
-    x, P = _scalar_update(x, P, theta_acc, np.asarray(H_ACCEL), design.R_accel, np.asarray(accel_ok, bool), True)
+    # accelerometer-tilt update (skipped when rejected), variance r_a
+    r_a = np.broadcast_to(np.asarray(r_accel, float), x.shape[:1])
+    x, P = _scalar_update(x, P, theta_acc, np.asarray(H_ACCEL), r_a, np.asarray(accel_ok, bool), True)
     return KfState(x, P), (x[:, 0], x[:, 1], x[:, 2])
 
 
-def kalman_filterpy_reference(design: KalmanDesign, gyro_y, gyro_ok, theta_acc, accel_ok, x0, P0=None):
-    """Reference run of the same filter with filterpy's KalmanFilter, one trial at a time.
+def filterpy_filter(design: KalmanDesign, x0, P0=None):
+    """A ``filterpy.kalman.KalmanFilter`` with this design's F, Q, H, R (one trial, joint update).
 
-    Inputs (K, n); returns (x (K, n, 3), P (K, n, 3, 3)).  Slow; for tests.
+    For single-trial use and as the reference :func:`kf_step` is tested against; R is set to the
+    moving value at |ω| = 0 (pass ``R=`` to ``update`` for another step's value).
     """
     from filterpy.kalman import KalmanFilter
 
+    kf = KalmanFilter(dim_x=3, dim_z=2)
+    kf.F, kf.Q = np.array(design.F), np.array(design.Q)
+    kf.H = np.array([H_GYRO, H_ACCEL])
+    kf.R = np.diag([design.R_gyro, design.R_accel])
+    kf.x = np.array(x0, float).reshape(3, 1)
+    kf.P = np.array(design.P0 if P0 is None else P0, float)
+    return kf
+
+
+def kalman_filterpy_reference(design: KalmanDesign, gyro_y, gyro_ok, theta_acc, accel_ok, r_accel, x0, P0=None):
+    """Reference run of the same filter with filterpy's KalmanFilter, one trial at a time.
+
+    Inputs (K, n) (the accelerometer innovation is not wrapped: keep θ away from ±π);
+    returns (x (K, n, 3), P (K, n, 3, 3)).  Slow; for tests.
+    """
     gyro_y, theta_acc = np.asarray(gyro_y, float), np.asarray(theta_acc, float)
     K_, n = gyro_y.shape
     xs, Ps = np.empty((K_, n, 3)), np.empty((K_, n, 3, 3))
     H = np.array([H_GYRO, H_ACCEL])
-    r = np.array([design.R_gyro, design.R_accel])
     for i in range(n):
-        kf = KalmanFilter(dim_x=3, dim_z=2)
-        kf.F, kf.Q = np.array(design.F), np.array(design.Q)
-        kf.x = np.array(x0[i], float).reshape(3, 1)
-        kf.P = np.array(design.P0 if P0 is None else P0[i], float)
+        kf = filterpy_filter(design, x0[i], None if P0 is None else P0[i])
         for k in range(K_):
             kf.predict()
+            r = np.array([design.R_gyro, r_accel[k, i]])
             rows = [j for j, ok in enumerate((gyro_ok[k, i], accel_ok[k, i])) if ok]
             if rows:
                 z = np.array([gyro_y[k, i], theta_acc[k, i]])[rows]
@@ -570,8 +704,9 @@ class Estimate(NamedTuple):
     wheel_speeds: np.ndarray    #: (n, 2) rad/s, relative to the chassis (left, right)
     forward_speed: np.ndarray   #: (n,) m/s, r φ̇, φ = θ + mean wheel angle (rolling)
     theta_accel: np.ndarray     #: (n,) rad, accelerometer tilt used this step
-    accel_rejected: np.ndarray  #: (n,) bool
-    gyro_saturated: np.ndarray  #: (n,) bool
+    accel_rejected: np.ndarray  #: (n,) bool, accelerometer not used this step
+    gyro_saturated: np.ndarray  #: (n,) bool, some gyro axis at a rail during the period
+    still: np.ndarray           #: (n,) bool, the front end's rest detector (accelerometer trusted)
 
 
 class EstimatorState(NamedTuple):
@@ -630,18 +765,19 @@ def estimator_step(state: EstimatorState, sample: ControlSample, design: Estimat
     ws = speeds[:, :2]
     # v = r φ̇ (rolling without slip)
     v_hat = d.wheels.wheel_radius * speeds[:, 2]
-    front, tm = front_end_step(state.front, gyro_c, np.asarray(sample.accel, float), v_hat, theta_prior,
-                               sample.accel_saturated, d.front_end)
-    tilt = _set_theta(state.tilt, state.primed, tm.theta)
     gsat = np.asarray(sample.gyro_saturated, bool)
+    front, tm = front_end_step(state.front, gyro_c, np.asarray(sample.accel, float), v_hat, theta_prior,
+                               sample.accel_saturated, gsat, d.front_end)
+    tilt = _set_theta(state.tilt, state.primed, tm.theta)
     if isinstance(d.tilt, KalmanDesign):
-        tilt, (th, thd, b) = kf_step(tilt, gyro[:, 1], ~gsat, tm.theta, ~tm.rejected, d.tilt)
+        r_a = accel_variance(tm.still, tm.rate_norm, d.tilt)
+        tilt, (th, thd, b) = kf_step(tilt, gyro[:, 1], ~gsat, tm.theta, ~tm.rejected, r_a, d.tilt)
     else:
-        tilt, (th, thd, b) = cf_step(tilt, gyro[:, 1], gsat, tm.theta, ~tm.rejected, d.tilt)
+        tilt, (th, thd, b) = cf_step(tilt, gyro[:, 1], gsat, tm.theta, ~tm.rejected, tm.still, d.tilt)
     offset, yaw = yaw_step(state.yaw_offset, gyro, th, ws, d.wheels)
     new = EstimatorState(front, tilt, wheels, offset, theta_gyro, np.ones_like(state.primed),
                          state.n_accel_rejected + tm.rejected, state.n_gyro_saturated + gsat)
-    return new, Estimate(th, thd, b, yaw, ws, v_hat, tm.theta, tm.rejected, gsat)
+    return new, Estimate(th, thd, b, yaw, ws, v_hat, tm.theta, tm.rejected, gsat, tm.still)
 
 
 class Estimator:
@@ -707,7 +843,8 @@ def export_coefficients(design: EstimatorDesign) -> dict:
 # --- evaluation over a sensor record -----------------------------------------------------
 
 class EstimateRecord(NamedTuple):
-    """Estimator output over a :class:`plants.sensors.SensorRecord` (leading axes K steps, n trials)."""
+    """Estimator output over a :class:`plants.sensors.SensorRecord`: each :class:`Estimate` field
+    with leading axes (K steps, n trials)."""
     theta: np.ndarray
     theta_dot: np.ndarray
     gyro_bias: np.ndarray
@@ -717,13 +854,17 @@ class EstimateRecord(NamedTuple):
     theta_accel: np.ndarray
     accel_rejected: np.ndarray
     gyro_saturated: np.ndarray
+    still: np.ndarray
+
+
+_BOOL_FIELDS = ("accel_rejected", "gyro_saturated", "still")
 
 
 def run_estimator(design: EstimatorDesign, record: SensorRecord, *, theta0=None, bias0=0.0) -> EstimateRecord:
-    """Run the estimator over every control sample of ``record``."""
+    """Run the estimator over every control sample of ``record`` (preallocated outputs)."""
     K, n = record.gyro.shape[:2]
-    out = EstimateRecord(*(np.empty((K, n, 2) if f == "wheel_speeds" else
-                                    (K, n), dtype=bool if f in ("accel_rejected", "gyro_saturated") else float)
+    out = EstimateRecord(*(np.empty((K, n, 2) if f == "wheel_speeds" else (K, n),
+                                    dtype=bool if f in _BOOL_FIELDS else float)
                            for f in EstimateRecord._fields))
     st = estimator_initial(design, n, theta0=theta0, bias0=bias0)
     for k in range(K):
@@ -731,3 +872,27 @@ def run_estimator(design: EstimatorDesign, record: SensorRecord, *, theta0=None,
         for name, arr in zip(Estimate._fields, e):
             getattr(out, name)[k] = arr
     return out
+
+
+class PitchErrorStats(NamedTuple):
+    """Pitch error θ̂ − θ over a window of a record, all trials pooled (degrees for the table)."""
+    rms_deg: float
+    max_deg: float
+    rms_per_trial_deg: np.ndarray   #: (n,)
+    steps: int                      #: control steps in the window
+
+
+def pitch_error(estimate: EstimateRecord, record: SensorRecord, window, *, accel_only: bool = False) -> PitchErrorStats:
+    """RMS and max |θ̂ − θ| over control instants t with window[0] < t ≤ window[1] (s).
+
+    ``accel_only`` scores the accelerometer tilt θ_acc instead of the filter's θ̂ (what a filter
+    that trusted the accelerometer blindly would report).
+    """
+    lo, hi = float(window[0]), float(window[1])
+    m = (record.t > lo) & (record.t <= hi)
+    if not m.any():
+        raise InputError(f"window = ({lo}, {hi}) s: no control instant of the record falls in it")
+    est = estimate.theta_accel if accel_only else estimate.theta
+    e = _wrap(est[m] - record.x[m, None, THETA])
+    return PitchErrorStats(float(np.degrees(np.sqrt(np.mean(e * e)))), float(np.degrees(np.max(np.abs(e)))),
+                           np.degrees(np.sqrt(np.mean(e * e, axis=0))), int(m.sum()))

@@ -25,7 +25,7 @@ Gyro (:func:`imu_step`), per sample at the IMU rate f_s (Δt = 1/f_s), per axis:
     b_rw ← b_rw + σ_rrw √Δt n₁                         rate random walk (rad/s/√s)
     b_gm ← φ b_gm + σ_bi √(1 − φ²) n₂,  φ = e^(−Δt/τ)   bias instability as Gauss–Markov, std σ_bi
     b = b_on + b_rw + b_gm                              b_on: turn-on bias, drawn at reset
-    y = ω_b + b + N_g √f_s n₃                          N_g: noise density (rad/s/√Hz)
+    y = (1 + s) ω_b + b + N_g √f_s n₃                   N_g: noise density (rad/s/√Hz); s: scale error
     code = clip(round(y / lsb), −2^(B−1), 2^(B−1) − 1),  lsb = range / 2^(B−1)
     saturated = any axis at a rail code;  output = code · lsb
 
@@ -33,20 +33,39 @@ The white-noise standard deviation per sample, N √f_s, is the usual discrete
 equivalent of a density N (Kalibr / MATLAB ``imuSensor`` convention).
 Accelerometer: the same with f_b, a constant bias (drawn at reset, default 0:
 assumed calibrated; an uncalibrated bias b_a gives a pitch error b_a/g rad that
-no filter can see), N_a and its range.
+no filter can see), N_a and its range.  The scale error s (default 0: not in the
+vehicle file) is drawn at reset with std ``gyro_scale_error``.
+
+Per-trial parameters: the noise/bias fields of :class:`ImuParams` listed in
+:data:`PER_TRIAL_FIELDS` accept an (n,) array, one value per trial, so one
+:class:`Imu` serves a Monte Carlo batch whose trials draw different IMUs.
+Random numbers: at reset each trial's Generator gives 9 normals (turn-on bias,
+accel bias, scale), then 12 per IMU sample (drawn in blocks), always in that order,
+so trial i's noise depends only on its own Generator.
 
 Encoders (:class:`Encoders`) count the wheel angle relative to the chassis:
-counts = floor((φ − φ₀) · cpr / 2π + phase), phase ∈ [0, 1) per wheel.
+counts = floor((φ − φ₀) · cpr / 2π + phase), phase ∈ [0, 1) per wheel, drawn at
+reset after the IMU's power-on draws.
 
 Control-rate samples (:class:`SensorSuite`): the IMU runs at ``vehicle.imu.rate``,
 the controller at ``vehicle.control.rate`` (an integer ratio k); a control sample
 averages the k IMU samples of its period, ORs their saturation flags, and reads
-the encoders at the end of the period.
+the encoders at the end of the period.  A closed loop calls either
+``SensorSuite.step(omega (k, n, 3), f (k, n, 3), wheel_angles (n, 2))`` once per
+control period, or ``Imu.step`` per IMU sample and :func:`average_samples`.  The
+truths come from :func:`imu_truth` with ẋ from the plant's own derivative
+(``Plant.derivative(command)[0]``, which uses the current contact modes; ẋ from
+``rhs`` with both wheels forced to stick is wrong while a wheel slips).
 
-Truth trajectories (:func:`tiltup_truth`, :func:`balancing_truth`) are built from
-the reduced model until the full multibody plant exists; :func:`sense` turns any
-truth trajectory (t, x, ẋ at the IMU rate) into a :class:`SensorRecord`, so the
-same evaluation can be rerun on the full plant.
+Truth trajectories: :func:`plant_truth` runs the full multibody plant on a
+scenario (the tilt-up case of issue 6); :func:`tiltup_truth` (reduced model, O
+held fixed) and :func:`balancing_truth` (planar wheeled pendulum) are synthetic;
+:func:`still_truth` is rest.  :func:`sense` turns any truth (t, x, ẋ at the IMU
+rate) into a :class:`SensorRecord`.
+
+Checked in tests/test_sensors.py: the specific force against second differences
+of the IMU point's world position on a multibody trajectory, the body rate
+against Rᵀ Ṙ, noise statistics against χ², and batch independence.
 """
 from __future__ import annotations
 
@@ -65,6 +84,7 @@ from .state import (NX, THETA, THETA_DOT, V, VLAT, WL_ANG, WL_SPEED, WR_ANG, WR_
 from .vehicle import load_vehicle
 
 _N_NOISE = 12  # standard normals per trial per IMU sample: gyro walk, gyro GM, gyro white, accel white
+_N_NOISE0 = 9  # standard normals per trial at power-on: gyro turn-on bias, accel bias, gyro scale
 
 
 # --- truth -------------------------------------------------------------------------------
@@ -117,9 +137,10 @@ def imu_position_world(x, position) -> np.ndarray:
 
 #: ImuParams fields that may be given per trial, as (n,) arrays (Monte Carlo draws them per trial).
 PER_TRIAL_FIELDS = ("gyro_noise_density", "gyro_bias_instability", "accel_noise_density",
-                    "gyro_bias_correlation_time", "gyro_rate_random_walk", "gyro_turn_on_bias", "accel_bias")
+                    "gyro_bias_correlation_time", "gyro_rate_random_walk", "gyro_turn_on_bias", "accel_bias",
+                    "gyro_scale_error")
 _NONNEG = ("gyro_rate_random_walk", "gyro_turn_on_bias", "accel_bias", "gyro_bias_instability",
-           "gyro_noise_density", "accel_noise_density")
+           "gyro_noise_density", "accel_noise_density", "gyro_scale_error")
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +162,7 @@ class ImuParams:
     gyro_rate_random_walk: float = 2.4e-6       #: rad/s/√s, bias random walk (default σ_bi/√(100 s))
     gyro_turn_on_bias: float = 8.7e-3           #: rad/s, std of the bias drawn at power-on (0.5 °/s)
     accel_bias: float = 0.0                     #: m/s², std of the constant accel bias drawn at power-on
+    gyro_scale_error: float = 0.0               #: 1, std of the per-axis gyro scale-factor error s (drawn at power-on)
     gyro_bits: int = 16                         #: ADC word length (sign included)
     accel_bits: int = 16                        #: ADC word length (sign included)
 
@@ -250,6 +272,7 @@ class ImuSample(NamedTuple):
 class ImuState(NamedTuple):
     """Hidden (truth-side) state of the IMU error model, per trial."""
     gyro_turn_on: np.ndarray     #: (n, 3) rad/s
+    gyro_scale: np.ndarray       #: (n, 3) 1, scale-factor error s per axis
     gyro_walk: np.ndarray        #: (n, 3) rad/s
     gyro_markov: np.ndarray      #: (n, 3) rad/s
     accel_bias: np.ndarray       #: (n, 3) m/s²
@@ -274,13 +297,14 @@ def _check_trials(params: ImuParams, n: int) -> None:
 
 
 def imu_initial_state(noise0, params: ImuParams) -> ImuState:
-    """Power-on state from (n, 6) standard normals (gyro turn-on bias, accel bias)."""
-    noise0 = as_array(noise0, "noise0", (None, 6))
+    """Power-on state from (n, 9) standard normals (gyro turn-on bias, accel bias, gyro scale)."""
+    noise0 = as_array(noise0, "noise0", (None, _N_NOISE0))
     _check_trials(params, noise0.shape[0])
     z = np.zeros((noise0.shape[0], 3))
-    # b_on = σ_on n ;  b_a = σ_a n   (per trial: σ may be an (n,) array)
-    return ImuState(params.column("gyro_turn_on_bias") * noise0[:, :3], z.copy(), z.copy(),
-                    params.column("accel_bias") * noise0[:, 3:])
+    # b_on = σ_on n ;  b_a = σ_a n ;  s = σ_s n   (per trial: σ may be an (n,) array)
+    return ImuState(params.column("gyro_turn_on_bias") * noise0[:, 0:3],
+                    params.column("gyro_scale_error") * noise0[:, 6:9], z.copy(), z.copy(),
+                    params.column("accel_bias") * noise0[:, 3:6])
 
 
 def imu_step(state: ImuState, omega_true, f_true, noise, params: ImuParams):
@@ -295,9 +319,9 @@ def imu_step(state: ImuState, omega_true, f_true, noise, params: ImuParams):
     walk = state.gyro_walk + col("gyro_rate_random_walk") * math.sqrt(dt) * noise[:, 0:3]
     # b_gm ← φ b_gm + σ_bi √(1 − φ²) n₂
     markov = phi * state.gyro_markov + col("gyro_bias_instability") * np.sqrt(1 - phi * phi) * noise[:, 3:6]
-    new = ImuState(state.gyro_turn_on, walk, markov, state.accel_bias)
-    # y = ω + b + N_g √f_s n₃
-    gyro_raw = omega_true + new.gyro_bias + col("gyro_noise_density") * math.sqrt(params.rate) * noise[:, 6:9]
+    new = state._replace(gyro_walk=walk, gyro_markov=markov)
+    # y = (1 + s) ω + b + N_g √f_s n₃
+    gyro_raw = (1.0 + state.gyro_scale) * omega_true + new.gyro_bias + col("gyro_noise_density") * math.sqrt(params.rate) * noise[:, 6:9]
     # f_m = f + b_a + N_a √f_s n₄
     accel_raw = f_true + state.accel_bias + col("accel_noise_density") * math.sqrt(params.rate) * noise[:, 9:12]
     gyro, gsat = _quantise(gyro_raw, params.gyro_lsb, params.gyro_bits)
@@ -363,7 +387,7 @@ class Imu:
     def reset(self, rngs) -> None:
         """Power on: one Generator per trial (a list), or one Generator for a single trial."""
         gens = _as_generators(rngs)
-        noise0 = np.stack([g.standard_normal(6) for g in gens])
+        noise0 = np.stack([g.standard_normal(_N_NOISE0) for g in gens])
         self.state = imu_initial_state(noise0, self.params)
         self._noise = _TrialNoise(gens, _N_NOISE, self._block)
 
