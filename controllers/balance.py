@@ -126,7 +126,10 @@ class MpcBalance:
             # the MPC works in deviations from its own operating point; hold the trial's position
             xi = x_bal[i].copy()
             xi[0] -= self.lqr.ref[i, 0]
-            res = mpc.step(xi)
+            # track the braking reference (Ω_ref between nodes), as the scheduled LQR does
+            xr = x_eq[i].copy()
+            xr[0] = 0.0
+            res = mpc.step(xi, x_ref=xr)
             u[i] = res.u
             fb = bool(res.fallback)
             status[i] = SolverStatus.FALLBACK if fb else SolverStatus.OK
