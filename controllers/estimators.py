@@ -811,7 +811,10 @@ class Estimator:
 # --- export ------------------------------------------------------------------------------
 
 def export_coefficients(design: EstimatorDesign) -> dict:
-    """Every constant the per-step equations use, as name -> (value, unit), for a C header."""
+    """Every constant the per-step equations use, as name -> (value, unit), for a C header.
+
+    Booleans are exported as 0/1, counts as integers; matrices element by element (row, column).
+    """
     fe, w = design.front_end, design.wheels
     out = {
         "dt": (fe.dt, "s"), "gravity": (fe.gravity, "m/s^2"),
@@ -820,23 +823,34 @@ def export_coefficients(design: EstimatorDesign) -> dict:
         "compensate": (int(fe.compensate), "bool"), "encoder_accel": (int(fe.encoder_accel), "bool"),
         "reject": (int(fe.reject), "bool"), "reject_threshold": (fe.reject_threshold, "m/s^2"),
         "alpha_lpf": (fe.alpha_coeff, "1"), "fwd_accel_lpf": (fe.accel_coeff, "1"),
+        "still_rate": (fe.still_rate, "rad/s"), "still_accel": (fe.still_accel, "m/s^2"),
+        "still_rate_dev": (fe.still_rate_dev, "rad/s"), "still_accel_dev": (fe.still_accel_dev, "m/s^2"),
+        "still_mean_lpf": (fe.still_mean_coeff, "1"), "still_steps": (fe.still_steps, "steps"),
         "wheel_radius": (w.wheel_radius, "m"), "half_track": (w.half_track, "m"),
         "count_to_rad": (w.count_to_rad, "rad"), "wheel_alpha": (w.alpha, "1"), "wheel_beta": (w.beta, "1"),
         "k_yaw": (w.k_yaw, "1"),
     }
     t = design.tilt
     if isinstance(t, ComplementaryDesign):
-        out.update(cf_k_theta=(t.k_theta, "1"), cf_k_bias=(t.k_bias, "rad/s per rad"))
+        out.update(cf_k_theta=(t.k_theta, "1"), cf_k_bias=(t.k_bias, "rad/s per rad"),
+                   cf_k_theta_still=(t.k_theta_still, "1"), cf_k_bias_still=(t.k_bias_still, "rad/s per rad"))
     else:
-        out.update(kf_R_gyro=(t.R_gyro, "(rad/s)^2"), kf_R_accel=(t.R_accel, "rad^2"))
+        out.update(kf_R_gyro=(t.R_gyro, "(rad/s)^2"), kf_R_accel_still=(t.R_accel_still, "rad^2"),
+                   kf_sigma_u0=(t.unmodelled_accel, "m/s^2"), kf_kappa=(t.unmodelled_accel_per_rate, "m/s^2 per rad/s"),
+                   kf_gravity=(t.gravity, "m/s^2"))
+        units = ("rad", "rad/s", "rad/s")
         for i in range(3):
             for j in range(3):
-                out[f"kf_Q{i}{j}"] = (float(t.Q[i, j]), "SI")
-                out[f"kf_P0{i}{j}"] = (float(t.P0[i, j]), "SI")
-                out[f"kf_Pss{i}{j}"] = (float(t.P_ss[i, j]), "SI")
+                u = f"{units[i]}*{units[j]}"
+                out[f"kf_F{i}{j}"] = (float(t.F[i, j]), "1" if i == j else ("s" if (i, j) == (0, 1) else "1"))
+                out[f"kf_Q{i}{j}"] = (float(t.Q[i, j]), u)
+                out[f"kf_P0{i}{j}"] = (float(t.P0[i, j]), u)
+                out[f"kf_Pss{i}{j}"] = (float(t.P_ss[i, j]), u)
             for j, nm in enumerate(("gyro", "accel")):
-                out[f"kf_Kss_{nm}{i}"] = (float(t.K_ss[i, j]), "SI")
+                out[f"kf_Kss_{nm}{i}"] = (float(t.K_ss[i, j]), f"{units[i]} per {('rad/s', 'rad')[j]}")
+                out[f"kf_Kss_still_{nm}{i}"] = (float(t.K_ss_still[i, j]), f"{units[i]} per {('rad/s', 'rad')[j]}")
         out["kf_bandwidth"] = (t.bandwidth, "Hz")
+        out["kf_bandwidth_still"] = (t.bandwidth_still, "Hz")
     return out
 
 
