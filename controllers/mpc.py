@@ -1,0 +1,1153 @@
+"""Constrained linear MPC for the balance phase, solved by OSQP (set up once, updated every step).
+
+The controller works on a discrete-time linearisation at an operating point
+(x_eq, u_eq) — an equilibrium of the linear model — in deviation coordinates
+x̃ = x − x_eq, ũ = u − u_eq:
+
+    x̃_{k+1} = A x̃_k + B ũ_k
+
+and solves, every control step, from the measured x̃_0,
+
+    min   Σ_{k=0}^{N-1} [(x̃_k − r_k)ᵀ Q (x̃_k − r_k) + ũ_kᵀ R ũ_k] + (x̃_N − r_N)ᵀ P (x̃_N − r_N) + ρ ‖ε‖²
+    s.t.  u_min ≤ u_eq + ũ_k ≤ u_max                        k = 0..N−1   (motor torque)
+          w_min ≤ C_b (x_eq + x̃_k) ≤ w_max                  k = 1..N     (wheel speed, hard)
+          s_min ≤ C_s (x_eq + x̃_k) − ε ≤ s_max,  ε free,  k = 1..N   (tilt, soft)
+
+with P the solution of the discrete algebraic Riccati equation (DARE) and
+K = (R + BᵀPB)⁻¹BᵀPA, so that with no constraint active the first move is
+exactly the LQR's, u = u_eq − K (x − x_eq) (Mayne et al. 2000; Rawlings, Mayne
+& Diehl, *Model Predictive Control*, 2nd ed., §2.5).  The state constraints
+start at k = 1 because x̃_0 is measured, not decided.  The soft bound has one
+slack per soft quantity for the whole horizon (as MATLAB's MPC Toolbox does), one
+row per step and no ε ≥ 0 rows: for a fixed plan, min ρ ε² over ε with
+C_s x_k − ε ∈ [s_min, s_max] for all k is ρ·(largest violation over the horizon)²,
+zero inside the bound.  It is a quadratic (not exact) penalty, so a large ρ keeps
+the violation small; a soft row can always be met, so it never makes the QP
+infeasible.  Sharing the slack keeps the QP small (n = N(nx+nu)+ns sparse,
+N nu + ns condensed).
+
+Two QP formulations (``Formulation``), both in OSQP's form
+min ½ zᵀ P_qp z + qᵀz, l ≤ A_qp z ≤ u (cost scaled by ½):
+
+* ``SPARSE``: z = [x̃_1..x̃_N, ũ_0..ũ_{N−1}, ε]; the dynamics are equality rows and
+  x̃_0 is eliminated, so only the first nx rows of l = u change:  l = u = −A x̃_0.
+* ``CONDENSED``: z = [ũ_0..ũ_{N−1}, ε]; X̃ = Φ x̃_0 + Γ Ũ is substituted, so P_qp is
+  dense, q = ΓᵀQ̄(Φ x̃_0 − r̄) and the bounds of every state row move with x̃_0.
+
+Which one is faster, and the OSQP settings, were chosen by measurement
+(``benchmarks/bench_mpc.py``; the numbers are in the README's "MPC" section).
+
+Every step maps the measurement to the QP vectors by an affine map
+(q, l, u) = (q₀, l₀, u₀) + G x̃_0 (+ H r̄ for references), updates OSQP's vectors,
+warm-starts from the previous solution and checks the solver status.  Anything
+but ``OSQP_SOLVED`` (``OSQP_SOLVED_INACCURATE`` only if allowed) — infeasible,
+iteration cap, time limit, non-finite numbers, an update error — hands the step
+to saturated LQR, u = clip(u_eq − K (x − x_eq), u_min, u_max); the fallback is
+counted, logged (logger ``controllers.mpc``, level WARNING) and reported in the
+step result, and the solver is cold-started so a diverged iterate is not reused.
+
+Gain scheduling: :meth:`LinearMpc.set_operating_point` accepts a new
+(A, B, x_eq, u_eq) of the same dimensions and pushes the new matrix values into
+the existing OSQP solver (same sparsity pattern, one refactorisation, no new
+setup).  Call it only when the scheduled point changes.
+"""
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, NamedTuple
+
+import numpy as np
+import osqp
+import scipy.linalg
+import scipy.sparse as sp
+
+from plants.checks import InputError, as_array
+
+log = logging.getLogger(__name__)
+
+SolverStatus = osqp.SolverStatus
+
+#: OSQP statuses the controller never accepts as a usable solution.
+_OK = frozenset({SolverStatus.OSQP_SOLVED})
+_OK_INACCURATE = frozenset({SolverStatus.OSQP_SOLVED, SolverStatus.OSQP_SOLVED_INACCURATE})
+
+
+class MpcError(InputError):
+    """A model, option or settings table the MPC cannot use."""
+
+
+class Formulation(enum.Enum):
+    """How the finite-horizon problem is posed to OSQP (see the module docstring)."""
+    SPARSE = "sparse"
+    CONDENSED = "condensed"
+
+
+class WarmStart(enum.Enum):
+    """How each solve is warm-started from the last solution (both then cold-start after a fallback)."""
+    PREVIOUS = "previous"   #: OSQP's own: the last (z, y) as they are
+    SHIFTED = "shifted"     #: the last plan moved one stage on (receding horizon), LQR on the last stage
+
+
+# OSQP settings that may appear in the design file, with their types.  time_limit is in s.
+OSQP_SETTING_TYPES: dict[str, type] = {
+    "rho": float, "sigma": float, "alpha": float, "eps_abs": float, "eps_rel": float,
+    "eps_prim_inf": float, "eps_dual_inf": float, "max_iter": int, "check_termination": int,
+    "scaling": int, "adaptive_rho": int, "adaptive_rho_interval": int, "adaptive_rho_tolerance": float,
+    "adaptive_rho_fraction": float, "polishing": bool, "polish_refine_iter": int, "delta": float,
+    "warm_starting": bool, "scaled_termination": bool, "check_dualgap": bool, "time_limit": float,
+}
+
+#: The controller's default OSQP settings, chosen by measurement (benchmarks/bench_mpc.py, README
+#: "MPC"): with the condensed QP and the shifted warm start, a fixed rho = 0.1 (no adaptive-rho
+#: refactorisations, which OSQP's vector-mode embedded C code cannot do) converged in a median of
+#: 1 iteration (p99 32, max 46) over a saturating closed-loop run, where rho = 1 needed p99 108 and
+#: rho = 10 hit the iteration cap; termination is checked every iteration (a warm start that is
+#: already optimal stops at once); 1e-3 tolerances; the iteration cap of 100 is the deterministic
+#: time budget (the embedded code has no clock) and anything that hits it falls back to LQR.
+#: time_limit = 1e10 s is OSQP's "none": a wall-clock limit would make simulations depend on the
+#: machine's load (and OSQP counts the setup time into the first solve's limit).
+#: The sparse QP is scaled differently: there rho = 0.1 hit the cap on every step and rho = 10
+#: converged best (median 15 iterations), so its default rho is 10 (``default_osqp_settings``).
+DEFAULT_OSQP_SETTINGS: dict = {
+    "rho": 0.1, "sigma": 1e-6, "alpha": 1.6, "eps_abs": 1e-3, "eps_rel": 1e-3,
+    "max_iter": 100, "check_termination": 1, "adaptive_rho": 0, "polishing": False,
+    "warm_starting": True, "scaling": 10, "time_limit": 1e10,
+}
+_FORMULATION_OSQP = {"condensed": {}, "sparse": {"rho": 10.0}}
+
+
+def default_osqp_settings(formulation: "Formulation") -> dict:
+    """DEFAULT_OSQP_SETTINGS with the per-formulation changes (measured; see above)."""
+    return {**DEFAULT_OSQP_SETTINGS, **_FORMULATION_OSQP[formulation.value]}
+
+
+# --------------------------------------------------------------------------------------------
+# Model, constraints
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DiscreteLinearModel:
+    """x̃_{k+1} = A x̃_k + B ũ_k about the equilibrium (x_eq, u_eq), sampled every ``dt``."""
+    A: np.ndarray                     #: (nx, nx), dimensionless per step
+    B: np.ndarray                     #: (nx, nu), state units per input unit per step
+    dt: float                         #: s, sample period
+    x_eq: np.ndarray                  #: (nx,), state units (SI)
+    u_eq: np.ndarray                  #: (nu,), input units (SI, N m for torques)
+    state_names: tuple[str, ...] = ()  #: optional, length nx
+    input_names: tuple[str, ...] = ()  #: optional, length nu
+
+    def __post_init__(self):
+        A = as_array(self.A, "A", (None, None))
+        nx = A.shape[0]
+        if A.shape != (nx, nx):
+            raise MpcError(f"A: expected a square matrix, got {A.shape}")
+        B = as_array(self.B, "B", (nx, None))
+        nu = B.shape[1]
+        if nu < 1:
+            raise MpcError("B: needs at least one input column")
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise MpcError(f"dt = {self.dt!r}: must be a finite number > 0 (s)")
+        x_eq = as_array(self.x_eq, "x_eq", (nx,))
+        u_eq = as_array(self.u_eq, "u_eq", (nu,))
+        for name, names, n in (("state_names", self.state_names, nx), ("input_names", self.input_names, nu)):
+            if names and len(names) != n:
+                raise MpcError(f"{name}: expected {n} names, got {len(names)}")
+        for name, v in (("A", A), ("B", B), ("x_eq", x_eq), ("u_eq", u_eq)):
+            v = v.copy()
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "state_names", tuple(self.state_names))
+        object.__setattr__(self, "input_names", tuple(self.input_names))
+
+    @property
+    def nx(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nu(self) -> int:
+        return self.B.shape[1]
+
+    @classmethod
+    def from_linearisation(cls, lin) -> "DiscreteLinearModel":
+        """From a :class:`plants.linearise.LinearModel` (its ZOH ``discrete`` system).
+
+        The discrete system acts on deviations; with an input delay of d samples its state is
+        z = [x_bal, u_{k−1}, …, u_{k−d}], so the absolute equilibrium is z_eq = [x_eq, u_eq, …, u_eq].
+        """
+        sysd = getattr(lin, "discrete", None)
+        if sysd is None:
+            raise MpcError("lin: needs a discrete model (plants.linearise.linearise(..., discrete=True))")
+        d = int(lin.delay_samples)
+        x_eq = np.concatenate([np.asarray(lin.x_eq, float)] + [np.asarray(lin.u_eq, float)] * d)
+        return cls.from_statespace(sysd, x_eq, lin.u_eq, state_names=tuple(lin.state_names),
+                                   input_names=tuple(sysd.input_labels))
+
+    @classmethod
+    def from_statespace(cls, sys, x_eq=None, u_eq=None, *, state_names=None, input_names=None):
+        """From a discrete python-control ``StateSpace`` (``sys.dt`` > 0); names default to the system's."""
+        dt = getattr(sys, "dt", None)
+        if dt is None or dt is True or not dt:
+            raise MpcError(f"sys.dt = {dt!r}: need a discrete-time system with a numeric sample period")
+        nx, nu = sys.A.shape[0], sys.B.shape[1]
+        if state_names is None:
+            state_names = tuple(getattr(sys, "state_labels", ()) or ())
+        if input_names is None:
+            input_names = tuple(getattr(sys, "input_labels", ()) or ())
+        return cls(A=np.asarray(sys.A), B=np.asarray(sys.B), dt=float(dt),
+                   x_eq=np.zeros(nx) if x_eq is None else x_eq, u_eq=np.zeros(nu) if u_eq is None else u_eq,
+                   state_names=state_names, input_names=input_names)
+
+    def state_index(self, key) -> int:
+        """Index of a state given by index or by name."""
+        if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+            if not 0 <= key < self.nx:
+                raise MpcError(f"state index {key}: out of range 0..{self.nx - 1}")
+            return int(key)
+        if key in self.state_names:
+            return self.state_names.index(key)
+        raise MpcError(f"state {key!r}: not one of {self.state_names or tuple(range(self.nx))}")
+
+
+def _bounds(lo, hi, n, name):
+    lo = np.full(n, -np.inf) if lo is None else np.broadcast_to(np.asarray(lo, float), (n,)).copy()
+    hi = np.full(n, np.inf) if hi is None else np.broadcast_to(np.asarray(hi, float), (n,)).copy()
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise MpcError(f"{name}: bounds contain NaN")
+    if np.any(lo > hi):
+        i = int(np.argmax(lo > hi))
+        raise MpcError(f"{name}[{i}]: lower bound {lo[i]} exceeds upper bound {hi[i]}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class MpcConstraints:
+    """Bounds in absolute (not deviation) units.  Rows with both bounds infinite are dropped.
+
+    ``C_bound`` maps the state to quantities with hard bounds w = C_bound x (e.g. the two
+    wheel speeds relative to the chassis, rad/s); ``C_soft`` to quantities with soft
+    bounds (e.g. the tilt, rad), whose violation costs ``soft_penalty`` ε² in the MPC.
+    """
+    u_min: np.ndarray                          #: (nu,), input units (N m)
+    u_max: np.ndarray                          #: (nu,), input units (N m)
+    C_bound: np.ndarray | None = None          #: (nb, nx)
+    w_min: np.ndarray | None = None            #: (nb,), units of C_bound x
+    w_max: np.ndarray | None = None            #: (nb,)
+    C_soft: np.ndarray | None = None           #: (ns, nx)
+    soft_min: np.ndarray | None = None         #: (ns,), units of C_soft x
+    soft_max: np.ndarray | None = None         #: (ns,)
+
+    def __post_init__(self):
+        u_min = as_array(self.u_min, "u_min", (None,), finite=False)
+        u_max = as_array(self.u_max, "u_max", (u_min.shape[0],), finite=False)
+        u_min, u_max = _bounds(u_min, u_max, u_min.shape[0], "u_min/u_max")
+        object.__setattr__(self, "u_min", u_min)
+        object.__setattr__(self, "u_max", u_max)
+        for C, lo, hi, what in (("C_bound", "w_min", "w_max", "hard bound"), ("C_soft", "soft_min", "soft_max", "soft bound")):
+            Cv = getattr(self, C)
+            if Cv is None:
+                if getattr(self, lo) is not None or getattr(self, hi) is not None:
+                    raise MpcError(f"{lo}/{hi}: given without {C}")
+                object.__setattr__(self, C, None)
+                continue
+            Cv = as_array(Cv, C, (None, None))
+            lov, hiv = _bounds(getattr(self, lo), getattr(self, hi), Cv.shape[0], f"{lo}/{hi}")
+            keep = np.isfinite(lov) | np.isfinite(hiv)
+            object.__setattr__(self, C, Cv[keep])
+            object.__setattr__(self, lo, lov[keep])
+            object.__setattr__(self, hi, hiv[keep])
+
+    def check_model(self, model: DiscreteLinearModel) -> None:
+        if self.u_min.shape[0] != model.nu:
+            raise MpcError(f"u_min: expected shape ({model.nu},), got {self.u_min.shape}")
+        for C in ("C_bound", "C_soft"):
+            Cv = getattr(self, C)
+            if Cv is not None and Cv.shape[1] != model.nx:
+                raise MpcError(f"{C}: expected {model.nx} columns (one per state), got {Cv.shape[1]}")
+        if np.any(model.u_eq < self.u_min) or np.any(model.u_eq > self.u_max):
+            raise MpcError(f"u_eq = {model.u_eq.tolist()}: outside the input bounds [{self.u_min.tolist()}, {self.u_max.tolist()}]")
+
+    @property
+    def n_bound(self) -> int:
+        return 0 if self.C_bound is None else self.C_bound.shape[0]
+
+    @property
+    def n_soft(self) -> int:
+        return 0 if self.C_soft is None else self.C_soft.shape[0]
+
+
+def balance_constraints(vehicle, model: DiscreteLinearModel, *, soft_tilt_deg: float = 10.0,
+                        wheel_speed_fraction: float = 0.95,
+                        flywheel_speed_fraction: float | None = None) -> MpcConstraints:
+    """The balance MPC's constraints from a vehicle's limits, for the state layout of
+    :mod:`plants.linearise` (states found by name: ``theta``, ``v``, ``theta_dot``, ``yaw_rate``,
+    ``flywheel_speed``; the inputs are the two wheel torques and the flywheel torque).
+
+    * torques: |τ_L|, |τ_R| ≤ motors.wheel.torque_limit, |τ_f| ≤ motors.flywheel.torque_limit (N m);
+    * wheel speeds relative to the chassis, hard (rolling, plants/state.py):
+      ω_L = (v − dΩ)/r − θ̇,  ω_R = (v + dΩ)/r − θ̇,  |ω_{L,R}| ≤ ``wheel_speed_fraction`` × speed_limit —
+      below 1 because the plant's motors lose driving torque over the last 5 % of their speed range;
+    * flywheel speed, hard, only if ``flywheel_speed_fraction`` is given:
+      |ω_f| ≤ ``flywheel_speed_fraction`` × motors.flywheel.speed_limit (rad/s).  Off by default:
+      over a horizon of N T the flywheel speed moves at most N T τ_f,max / I'_1 (8 rad/s for the
+      reference vehicle at N = 30, T = 2 ms, against a 209 rad/s margin at the nominal speed), so
+      the rows would never bind while costing N dense rows in the condensed QP;
+    * tilt, soft: |θ| ≤ ``soft_tilt_deg`` (deg).
+    """
+    from plants.vehicle import load_vehicle
+    v = load_vehicle(vehicle)
+    fracs = (("soft_tilt_deg", soft_tilt_deg, 90.0), ("wheel_speed_fraction", wheel_speed_fraction, 1.0))
+    if flywheel_speed_fraction is not None:
+        fracs += (("flywheel_speed_fraction", flywheel_speed_fraction, 1.0),)
+    for name, val, hi in fracs:
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0 < val <= hi or (hi == 90.0 and val == hi):
+            raise MpcError(f"{name} = {val!r}: must be in (0, {hi:g}{')' if hi == 90.0 else ']'}")
+    if model.nu != 3:
+        raise MpcError(f"model: expected the 3 balance inputs (tau_wheel_left, tau_wheel_right, tau_flywheel), got {model.nu}")
+    i = {n: model.state_index(n) for n in ("theta", "v", "theta_dot", "yaw_rate", "flywheel_speed")}
+    r, d = v.wheels.radius, v.wheels.half_track
+    Cb = np.zeros((3, model.nx))
+    # ω_L = (v − dΩ)/r − θ̇
+    Cb[0, i["v"]], Cb[0, i["yaw_rate"]], Cb[0, i["theta_dot"]] = 1.0 / r, -d / r, -1.0
+    # ω_R = (v + dΩ)/r − θ̇
+    Cb[1, i["v"]], Cb[1, i["yaw_rate"]], Cb[1, i["theta_dot"]] = 1.0 / r, d / r, -1.0
+    Cb[2, i["flywheel_speed"]] = 1.0
+    wmax = np.array([wheel_speed_fraction * v.motors.wheel.speed_limit] * 2
+                    + [math.inf if flywheel_speed_fraction is None
+                       else flywheel_speed_fraction * v.motors.flywheel.speed_limit])
+    tmax = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
+    Cs = np.zeros((1, model.nx))
+    Cs[0, i["theta"]] = 1.0
+    b = math.radians(soft_tilt_deg)
+    return MpcConstraints(u_min=-tmax, u_max=tmax, C_bound=Cb, w_min=-wmax, w_max=wmax,
+                          C_soft=Cs, soft_min=[-b], soft_max=[b])
+
+
+# --------------------------------------------------------------------------------------------
+# LQR: terminal cost and fallback
+# --------------------------------------------------------------------------------------------
+
+class LqrTerminal(NamedTuple):
+    K: np.ndarray   #: (nu, nx), u = u_eq − K (x − x_eq)
+    P: np.ndarray   #: (nx, nx), DARE solution, the terminal cost weight
+
+
+def dlqr_terminal(A, B, Q, R) -> LqrTerminal:
+    """Discrete LQR gain and DARE solution: P = AᵀPA − AᵀPB (R + BᵀPB)⁻¹ BᵀPA + Q."""
+    try:
+        P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise MpcError(f"DARE has no stabilising solution for this (A, B, Q, R): {exc}") from None
+    # K = (R + BᵀPB)⁻¹ BᵀPA
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    P = 0.5 * (P + P.T)
+    return LqrTerminal(K=K, P=P)
+
+
+def saturated_lqr(x, K, x_eq, u_eq, u_min, u_max) -> np.ndarray:
+    """u = clip(u_eq − K (x − x_eq), u_min, u_max); x may carry leading (trial) axes."""
+    x = np.asarray(x, float)
+    # u = u_eq − K (x − x_eq)
+    u = u_eq - (x - x_eq) @ K.T
+    return np.clip(u, u_min, u_max)
+
+
+# --------------------------------------------------------------------------------------------
+# Fixed-pattern sparse assembly (so an operating-point update keeps OSQP's sparsity pattern)
+# --------------------------------------------------------------------------------------------
+
+class _Triplets:
+    """Collects (row, col, value) blocks in a fixed order; zeros are kept when asked."""
+
+    def __init__(self):
+        self.r, self.c, self.v = [], [], []
+
+    def block(self, r0, c0, M, *, keep_zeros=True, upper=False):
+        M = np.atleast_2d(np.asarray(M, float))
+        ii, jj = np.indices(M.shape)
+        mask = np.ones(M.shape, bool) if keep_zeros else (M != 0)
+        if upper:
+            mask &= (ii + r0) <= (jj + c0)
+        self.r.append((ii[mask] + r0).ravel())
+        self.c.append((jj[mask] + c0).ravel())
+        self.v.append(M[mask].ravel())
+
+    def csc(self, shape) -> sp.csc_matrix:
+        r = np.concatenate(self.r) if self.r else np.zeros(0, int)
+        c = np.concatenate(self.c) if self.c else np.zeros(0, int)
+        v = np.concatenate(self.v) if self.v else np.zeros(0)
+        order = np.lexsort((r, c))
+        r, c, v = r[order], c[order], v[order]
+        if r.size and np.any((np.diff(c) == 0) & (np.diff(r) == 0)):
+            raise RuntimeError("duplicate entry in QP assembly")  # a bug in this module, not bad input
+        indptr = np.concatenate(([0], np.cumsum(np.bincount(c, minlength=shape[1]))))
+        return sp.csc_matrix((v, r.astype(np.int64), indptr.astype(np.int64)), shape=shape)
+
+
+# --------------------------------------------------------------------------------------------
+# The QP
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class MpcQp:
+    """The MPC's QP and the affine map from measurement to its vectors.
+
+    q = q0 + Gq x̃_0 + Hq r̄,  l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0, with r̄ = [r_1..r_N] stacked
+    (deviations).  Gq, Gl, Gu act only on the rows listed in q_rows / b_rows (the rest are
+    constant).  The first move is ũ_0 = z[u0_index : u0_index + nu].
+    """
+    model: DiscreteLinearModel
+    constraints: MpcConstraints
+    Q: np.ndarray                 #: (nx, nx) stage state weight
+    R: np.ndarray                 #: (nu, nu) stage input weight
+    horizon: int                  #: N, steps
+    soft_penalty: float           #: ρ, cost per (unit of C_soft x)² of violation
+    formulation: Formulation
+    K: np.ndarray                 #: (nu, nx) LQR gain (fallback, and the unconstrained first move)
+    P_terminal: np.ndarray        #: (nx, nx) DARE solution
+    P: sp.csc_matrix              #: (n, n) upper triangle
+    A: sp.csc_matrix              #: (m, n)
+    q0: np.ndarray
+    l0: np.ndarray
+    u0: np.ndarray
+    q_rows: np.ndarray            #: rows of q that depend on x̃_0
+    Gq: np.ndarray                #: (len(q_rows), nx)
+    Hq: sp.csr_matrix             #: (n, N nx) reference map
+    b_rows: np.ndarray            #: rows of l/u that depend on x̃_0
+    Gl: np.ndarray                #: (len(b_rows), nx)
+    Gu: np.ndarray                #: (len(b_rows), nx)
+    u0_index: int
+    eq_rows: np.ndarray           #: rows with l = u (dynamics), for information
+
+    @property
+    def n(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.A.shape[0]
+
+
+def _stage_weights(model, Q, R):
+    Q = as_array(Q, "Q")
+    R = as_array(R, "R")
+    if Q.ndim == 1:
+        Q = np.diag(Q)
+    if R.ndim == 1:
+        R = np.diag(R)
+    if Q.shape != (model.nx, model.nx):
+        raise MpcError(f"Q: expected shape ({model.nx}, {model.nx}) or ({model.nx},), got {Q.shape}")
+    if R.shape != (model.nu, model.nu):
+        raise MpcError(f"R: expected shape ({model.nu}, {model.nu}) or ({model.nu},), got {R.shape}")
+    if not np.allclose(Q, Q.T) or np.min(np.linalg.eigvalsh(0.5 * (Q + Q.T))) < -1e-12 * max(1.0, np.abs(Q).max()):
+        raise MpcError("Q: must be symmetric positive semidefinite")
+    if not np.allclose(R, R.T) or np.min(np.linalg.eigvalsh(0.5 * (R + R.T))) <= 0:
+        raise MpcError("R: must be symmetric positive definite")
+    return 0.5 * (Q + Q.T), 0.5 * (R + R.T)
+
+
+def design_mpc(model: DiscreteLinearModel, constraints: MpcConstraints, *, Q, R, horizon: int,
+               soft_penalty: float = 1e4, formulation: Formulation = Formulation.SPARSE) -> MpcQp:
+    """Build the MPC's QP (see the module docstring); terminal cost from the DARE."""
+    if not isinstance(model, DiscreteLinearModel):
+        raise MpcError(f"model: expected a DiscreteLinearModel, got {type(model).__name__}")
+    if not isinstance(constraints, MpcConstraints):
+        raise MpcError(f"constraints: expected MpcConstraints, got {type(constraints).__name__}")
+    constraints.check_model(model)
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise MpcError(f"horizon = {horizon!r}: must be an integer >= 1 (steps)")
+    if not (isinstance(soft_penalty, (int, float)) and math.isfinite(soft_penalty) and soft_penalty > 0):
+        raise MpcError(f"soft_penalty = {soft_penalty!r}: must be a finite number > 0")
+    if not isinstance(formulation, Formulation):
+        raise MpcError(f"formulation = {formulation!r}: expected a Formulation")
+    Qs, Rs = _stage_weights(model, Q, R)
+    term = dlqr_terminal(model.A, model.B, Qs, Rs)
+    build = _build_sparse if formulation is Formulation.SPARSE else _build_condensed
+    parts = build(model, constraints, Qs, Rs, term.P, int(horizon), float(soft_penalty))
+    return MpcQp(model=model, constraints=constraints, Q=Qs, R=Rs, horizon=int(horizon),
+                 soft_penalty=float(soft_penalty), formulation=formulation, K=term.K, P_terminal=term.P, **parts)
+
+
+def _common_rows(cons, model, N):
+    """Absolute-to-deviation bounds for the per-step rows."""
+    du_lo, du_hi = cons.u_min - model.u_eq, cons.u_max - model.u_eq
+    if cons.n_bound:
+        dw_lo, dw_hi = cons.w_min - cons.C_bound @ model.x_eq, cons.w_max - cons.C_bound @ model.x_eq
+    else:
+        dw_lo = dw_hi = np.zeros(0)
+    if cons.n_soft:
+        ds_lo, ds_hi = cons.soft_min - cons.C_soft @ model.x_eq, cons.soft_max - cons.C_soft @ model.x_eq
+    else:
+        ds_lo = ds_hi = np.zeros(0)
+    return du_lo, du_hi, dw_lo, dw_hi, ds_lo, ds_hi
+
+
+def _build_sparse(model, cons, Q, R, PN, N, rho):
+    nx, nu, nb, ns = model.nx, model.nu, cons.n_bound, cons.n_soft
+    A, B = model.A, model.B
+    ix = lambda k: (k - 1) * nx                  # column of x̃_k, k = 1..N
+    iu = lambda k: N * nx + k * nu               # column of ũ_k, k = 0..N−1
+    ie = N * nx + N * nu                         # column of ε (one slack per soft quantity, all stages)
+    n = N * (nx + nu) + ns
+
+    # Cost ½ zᵀ P z: Q on x̃_1..x̃_{N−1}, P_N on x̃_N, R on ũ, ρ on ε (cost J/2, so weights as given).
+    Pt = _Triplets()
+    for k in range(1, N):
+        Pt.block(ix(k), ix(k), Q, keep_zeros=False, upper=True)
+    Pt.block(ix(N), ix(N), PN, upper=True)
+    for k in range(N):
+        Pt.block(iu(k), iu(k), R, keep_zeros=False, upper=True)
+    if ns:
+        Pt.block(ie, ie, rho * np.eye(ns), keep_zeros=False, upper=True)
+    P = Pt.csc((n, n))
+
+    At = _Triplets()
+    lo, hi = [], []
+    row = 0
+    # Dynamics: B ũ_0 − x̃_1 = −A x̃_0;  A x̃_k + B ũ_k − x̃_{k+1} = 0.
+    for k in range(N):
+        if k > 0:
+            At.block(row, ix(k), A)
+        At.block(row, iu(k), B)
+        At.block(row, ix(k + 1), -np.eye(nx), keep_zeros=False)
+        lo.append(np.zeros(nx)); hi.append(np.zeros(nx))
+        row += nx
+    eq_rows = np.arange(row)
+    du_lo, du_hi, dw_lo, dw_hi, ds_lo, ds_hi = _common_rows(cons, model, N)
+    for k in range(N):
+        At.block(row, iu(k), np.eye(nu), keep_zeros=False)
+        lo.append(du_lo); hi.append(du_hi)
+        row += nu
+    for k in range(1, N + 1):
+        if nb:
+            At.block(row, ix(k), cons.C_bound)
+            lo.append(dw_lo); hi.append(dw_hi)
+            row += nb
+    for k in range(1, N + 1):
+        if ns:
+            # s_lo ≤ C_s x̃_k − ε_k ≤ s_hi, ε_k free (see the module docstring)
+            At.block(row, ix(k), cons.C_soft)
+            At.block(row, ie, -np.eye(ns), keep_zeros=False)
+            lo.append(ds_lo); hi.append(ds_hi)
+            row += ns
+    Aqp = At.csc((row, n))
+
+    # References: −Q̄ r̄ on the x̃ columns (r̄ = [r_1..r_N]).
+    Qbar = sp.block_diag([Q] * (N - 1) + [PN], format="csr")
+    Hq = sp.vstack([-Qbar, sp.csr_matrix((n - N * nx, N * nx))], format="csr")
+    return dict(P=P, A=Aqp, q0=np.zeros(n), l0=np.concatenate(lo), u0=np.concatenate(hi),
+                q_rows=np.zeros(0, int), Gq=np.zeros((0, nx)), Hq=Hq,
+                b_rows=np.arange(nx), Gl=-A.copy(), Gu=-A.copy(), u0_index=iu(0), eq_rows=eq_rows)
+
+
+def prediction_matrices(A, B, N):
+    """Φ = [A; A²; …; A^N] and Γ with block (i, j) = A^{i−j} B for j ≤ i (X̃ = Φ x̃_0 + Γ Ũ)."""
+    nx, nu = B.shape
+    Phi = np.zeros((N * nx, nx))
+    Gam = np.zeros((N * nx, N * nu))
+    Ak = np.eye(nx)
+    powers = []  # A^k B
+    for k in range(N):
+        powers.append(Ak @ B)
+        Ak = A @ Ak
+        Phi[k * nx:(k + 1) * nx] = Ak
+    for i in range(N):
+        for j in range(i + 1):
+            Gam[i * nx:(i + 1) * nx, j * nu:(j + 1) * nu] = powers[i - j]
+    return Phi, Gam
+
+
+def _build_condensed(model, cons, Q, R, PN, N, rho):
+    nx, nu, nb, ns = model.nx, model.nu, cons.n_bound, cons.n_soft
+    Phi, Gam = prediction_matrices(model.A, model.B, N)
+    Qbar = scipy.linalg.block_diag(*([Q] * (N - 1) + [PN]))
+    Rbar = scipy.linalg.block_diag(*([R] * N))
+    nU, nE = N * nu, ns
+    n = nU + nE
+    # H = ΓᵀQ̄Γ + R̄ ;  q_U = ΓᵀQ̄(Φ x̃_0 − r̄)
+    H = Gam.T @ Qbar @ Gam + Rbar
+    H = 0.5 * (H + H.T)
+    Pt = _Triplets()
+    Pt.block(0, 0, H, upper=True)
+    if ns:
+        Pt.block(nU, nU, rho * np.eye(nE), keep_zeros=False, upper=True)
+    P = Pt.csc((n, n))
+    Gq = Gam.T @ Qbar @ Phi
+    Hq = sp.vstack([sp.csr_matrix(-Gam.T @ Qbar), sp.csr_matrix((nE, N * nx))], format="csr")
+
+    du_lo, du_hi, dw_lo, dw_hi, ds_lo, ds_hi = _common_rows(cons, model, N)
+    At = _Triplets()
+    lo, hi, Gl = [], [], []
+    row = 0
+    At.block(0, 0, np.eye(nU), keep_zeros=False)
+    lo.append(np.tile(du_lo, N)); hi.append(np.tile(du_hi, N)); Gl.append(np.zeros((nU, nx)))
+    row += nU
+    if nb:
+        Cb = scipy.linalg.block_diag(*([cons.C_bound] * N))
+        # w_lo − C̄ Φ x̃_0 ≤ C̄ Γ Ũ ≤ w_hi − C̄ Φ x̃_0
+        At.block(row, 0, Cb @ Gam)
+        lo.append(np.tile(dw_lo, N)); hi.append(np.tile(dw_hi, N)); Gl.append(-Cb @ Phi)
+        row += N * nb
+    if ns:
+        Cs = scipy.linalg.block_diag(*([cons.C_soft] * N))
+        # s_lo − C̄_s Φ x̃_0 ≤ C̄_s Γ Ũ − E ≤ s_hi − C̄_s Φ x̃_0
+        At.block(row, 0, Cs @ Gam)
+        At.block(row, nU, -np.tile(np.eye(ns), (N, 1)), keep_zeros=False)
+        lo.append(np.tile(ds_lo, N)); hi.append(np.tile(ds_hi, N)); Gl.append(-Cs @ Phi)
+        row += N * ns
+    Aqp = At.csc((row, n))
+    Gl = np.vstack(Gl)
+    # Rows that move with x̃_0, by structure (not by value, so a new operating point keeps them).
+    rows = np.arange(nU, nU + N * nb + N * ns)
+    return dict(P=P, A=Aqp, q0=np.zeros(n), l0=np.concatenate(lo), u0=np.concatenate(hi),
+                q_rows=np.arange(nU), Gq=Gq, Hq=Hq, b_rows=rows, Gl=Gl[rows], Gu=Gl[rows].copy(),
+                u0_index=0, eq_rows=np.zeros(0, int))
+
+
+def _reference_stack(qp: MpcQp, x_ref) -> np.ndarray | None:
+    """r̄ (N nx,) in deviations from an absolute reference of shape (nx,) or (N, nx); None → none."""
+    if x_ref is None:
+        return None
+    nx, N = qp.model.nx, qp.horizon
+    r = np.asarray(x_ref, float)
+    if r.shape == (nx,):
+        r = np.broadcast_to(r, (N, nx))
+    elif r.shape != (N, nx):
+        raise MpcError(f"x_ref: expected shape ({nx},) or ({N}, {nx}), got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise MpcError("x_ref: contains NaN or inf")
+    return (r - qp.model.x_eq).ravel()
+
+
+def qp_vectors(qp: MpcQp, x, x_ref=None):
+    """(q, l, u) of the QP for the measured state x (absolute) and an optional reference."""
+    x = as_array(x, "x", (qp.model.nx,))
+    dx = x - qp.model.x_eq
+    q = qp.q0.copy()
+    # q = q0 + Gq x̃_0 + Hq r̄
+    if qp.q_rows.size:
+        q[qp.q_rows] += qp.Gq @ dx
+    r = _reference_stack(qp, x_ref)
+    if r is not None:
+        q += qp.Hq @ r
+    l, u = qp.l0.copy(), qp.u0.copy()
+    # l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0
+    l[qp.b_rows] += qp.Gl @ dx
+    u[qp.b_rows] += qp.Gu @ dx
+    return q, l, u
+
+
+def lqr_warm_start(qp: MpcQp, x) -> np.ndarray:
+    """The primal z of the unconstrained LQR rollout from x (a warm start that meets the dynamics)."""
+    m = qp.model
+    dx = np.asarray(x, float) - m.x_eq
+    N, nx, nu, ns = qp.horizon, m.nx, m.nu, qp.constraints.n_soft
+    X = np.zeros((N, nx))
+    U = np.zeros((N, nu))
+    for k in range(N):
+        U[k] = -qp.K @ dx
+        dx = m.A @ dx + m.B @ U[k]
+        X[k] = dx
+    E = np.zeros(ns)
+    if qp.formulation is Formulation.SPARSE:
+        return np.concatenate([X.ravel(), U.ravel(), E])
+    return np.concatenate([U.ravel(), E])
+
+
+def _stage_blocks(qp: MpcQp):
+    """(start, width) of every per-stage block of z and of the constraint rows (N stages each)."""
+    m, c, N = qp.model, qp.constraints, qp.horizon
+    nx, nu, nb, ns = m.nx, m.nu, c.n_bound, c.n_soft
+    if qp.formulation is Formulation.SPARSE:
+        zb = [(0, nx), (N * nx, nu)]
+        yb = [(0, nx), (N * nx, nu), (N * (nx + nu), nb), (N * (nx + nu + nb), ns)]
+    else:
+        zb = [(0, nu)]
+        yb = [(0, nu), (N * nu, nb), (N * (nu + nb), ns)]
+    return [b for b in zb if b[1]], [b for b in yb if b[1]]
+
+
+def shift_maps(qp: MpcQp):
+    """Index maps for the shifted warm start: z_new = z_old[z_perm], y_new = y_old[y_perm].
+
+    Stage k of the new plan starts from stage k + 1 of the old one (the receding horizon); the
+    last stage repeats the old last stage (the caller overwrites it).  Returns
+    (z_perm, y_perm, y_last) with y_last the rows of the last stage (their duals are zeroed).
+    """
+    N = qp.horizon
+    zb, yb = _stage_blocks(qp)
+
+    def perm(blocks, size):
+        p = np.arange(size)
+        last = []
+        for start, w in blocks:
+            for k in range(N - 1):
+                p[start + k * w:start + (k + 1) * w] = np.arange(start + (k + 1) * w, start + (k + 2) * w)
+            last.append(np.arange(start + (N - 1) * w, start + N * w))
+        return p, np.concatenate(last) if last else np.zeros(0, int)
+
+    z_perm, _ = perm(zb, qp.n)
+    y_perm, y_last = perm(yb, qp.m)
+    return z_perm, y_perm, y_last
+
+
+# --------------------------------------------------------------------------------------------
+# Settings (the design file's [mpc] table)
+# --------------------------------------------------------------------------------------------
+
+def _fail(src, fld, value, why):
+    raise MpcError(f"{src}: {fld} = {value!r}: {why}")
+
+
+def _num(src, fld, v, *, positive=False, nonneg=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        _fail(src, fld, v, "must be a finite number")
+    if positive and not v > 0:
+        _fail(src, fld, v, "must be > 0")
+    if nonneg and not v >= 0:
+        _fail(src, fld, v, "must be >= 0")
+    return float(v)
+
+
+def _vector(src, fld, v, *, positive=False, nonneg=False):
+    if not isinstance(v, (list, tuple)) or not v:
+        _fail(src, fld, v, "must be a non-empty list of numbers")
+    return tuple(_num(src, f"{fld}[{i}]", x, positive=positive, nonneg=nonneg) for i, x in enumerate(v))
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """The ``[mpc]`` table of a design file.
+
+    ``Q``/``R`` are the diagonals of the stage weights, or ``"bryson"``: Q_ii = 1/x_max_i²
+    from ``bryson_state_max`` (state units), R_ii = 1/u_max_i² from ``bryson_input_max``
+    (input units; default: the input bounds given to the controller).
+    """
+    horizon: int = 30                                  #: steps (N), at the model's dt
+    Q: tuple[float, ...] | None = None                 #: diagonal of Q (1/state unit²); None = Bryson
+    R: tuple[float, ...] | None = None                 #: diagonal of R (1/input unit²); None = Bryson
+    bryson_state_max: tuple[float, ...] | None = None  #: acceptable |x_i − x_eq,i|, state units
+    bryson_input_max: tuple[float, ...] | None = None  #: acceptable |u_i − u_eq,i|, input units
+    soft_tilt_deg: float = 10.0                        #: deg, soft bound on |tilt|
+    soft_penalty: float = 1e4                          #: cost per rad² of tilt-bound violation
+    wheel_speed_fraction: float = 0.95                 #: hard wheel-speed bound, fraction of motors.wheel.speed_limit
+    formulation: Formulation = Formulation.CONDENSED    #: chosen by measurement (README "MPC")
+    warm_start: WarmStart = WarmStart.SHIFTED          #: chosen by measurement (README "MPC")
+    accept_inaccurate: bool = False                    #: use OSQP_SOLVED_INACCURATE solutions
+    osqp: Mapping = field(default_factory=dict)        #: OSQP settings over DEFAULT_OSQP_SETTINGS
+    source: str = "<memory>"
+
+    def __post_init__(self):
+        src = self.source
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            _fail(src, "mpc.horizon", self.horizon, "must be an integer >= 1 (steps)")
+        for name in ("Q", "R", "bryson_state_max", "bryson_input_max"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, _vector(src, f"mpc.{name}", v, nonneg=name == "Q",
+                                                       positive=name != "Q"))
+        if self.Q is None and self.bryson_state_max is None:
+            _fail(src, "mpc.bryson_state_max", None, 'required when mpc.Q = "bryson"')
+        _num(src, "mpc.soft_tilt_deg", self.soft_tilt_deg, positive=True)
+        if not self.soft_tilt_deg < 90:
+            _fail(src, "mpc.soft_tilt_deg", self.soft_tilt_deg, "must be < 90 deg")
+        _num(src, "mpc.soft_penalty", self.soft_penalty, positive=True)
+        _num(src, "mpc.wheel_speed_fraction", self.wheel_speed_fraction, positive=True)
+        if not self.wheel_speed_fraction <= 1:
+            _fail(src, "mpc.wheel_speed_fraction", self.wheel_speed_fraction, "must be <= 1")
+        if not isinstance(self.formulation, Formulation):
+            _fail(src, "mpc.formulation", self.formulation, "must be a Formulation")
+        if not isinstance(self.warm_start, WarmStart):
+            _fail(src, "mpc.warm_start", self.warm_start, "must be a WarmStart")
+        if not isinstance(self.accept_inaccurate, bool):
+            _fail(src, "mpc.accept_inaccurate", self.accept_inaccurate, "must be true or false")
+        if not isinstance(self.osqp, Mapping):
+            _fail(src, "mpc.osqp", self.osqp, "must be a table")
+        clean = {}
+        for k, v in self.osqp.items():
+            typ = OSQP_SETTING_TYPES.get(k)
+            if typ is None:
+                _fail(src, f"mpc.osqp.{k}", v, f"unknown OSQP setting (expected one of {', '.join(sorted(OSQP_SETTING_TYPES))})")
+            if typ is bool:
+                if not isinstance(v, bool):
+                    _fail(src, f"mpc.osqp.{k}", v, "must be true or false")
+            elif typ is int:
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    _fail(src, f"mpc.osqp.{k}", v, "must be an integer >= 0")
+            else:
+                v = _num(src, f"mpc.osqp.{k}", v, nonneg=True)
+            clean[k] = v
+        for k in ("rho", "sigma", "time_limit"):
+            if k in clean and not clean[k] > 0:
+                _fail(src, f"mpc.osqp.{k}", clean[k], "must be > 0 (time_limit: OSQP's default 1e10 s means none)"
+                      if k == "time_limit" else "must be > 0")
+        if "alpha" in clean and not 0 < clean["alpha"] < 2:
+            _fail(src, "mpc.osqp.alpha", clean["alpha"], "must be in (0, 2)")
+        if clean.get("max_iter", 1) < 1:
+            _fail(src, "mpc.osqp.max_iter", clean["max_iter"], "must be >= 1")
+        object.__setattr__(self, "osqp", dict(clean))
+
+    @classmethod
+    def from_dict(cls, table: Mapping, source: str = "<memory>") -> "MpcSettings":
+        """Parse an ``[mpc]`` table; errors name the file, the field and the value."""
+        src = source
+        if not isinstance(table, Mapping):
+            _fail(src, "mpc", table, "must be a table")
+        known = {"horizon", "Q", "R", "bryson_state_max", "bryson_input_max", "soft_tilt_deg",
+                 "soft_penalty", "wheel_speed_fraction", "formulation", "warm_start", "accept_inaccurate", "osqp"}
+        for k in table:
+            if k not in known:
+                _fail(src, f"mpc.{k}", table[k], f"unknown key (expected one of {', '.join(sorted(known))})")
+        kw = {}
+        for name in ("Q", "R"):
+            if name not in table:
+                _fail(src, f"mpc.{name}", None, 'missing (a list of diagonal weights, or "bryson")')
+            v = table[name]
+            if isinstance(v, str):
+                if v != "bryson":
+                    _fail(src, f"mpc.{name}", v, 'must be a list of numbers or "bryson"')
+                kw[name] = None
+            else:
+                kw[name] = _vector(src, f"mpc.{name}", v, nonneg=name == "Q", positive=name == "R")
+        if "formulation" in table:
+            v = table["formulation"]
+            names = {f.value: f for f in Formulation}
+            if v not in names:
+                _fail(src, "mpc.formulation", v, f"must be one of {', '.join(sorted(names))}")
+            kw["formulation"] = names[v]
+        if "warm_start" in table:
+            v = table["warm_start"]
+            names = {f.value: f for f in WarmStart}
+            if v not in names:
+                _fail(src, "mpc.warm_start", v, f"must be one of {', '.join(sorted(names))}")
+            kw["warm_start"] = names[v]
+        for name in ("horizon", "bryson_state_max", "bryson_input_max", "soft_tilt_deg", "soft_penalty",
+                     "wheel_speed_fraction", "accept_inaccurate", "osqp"):
+            if name in table:
+                kw[name] = table[name]
+        return cls(source=src, **kw)
+
+    def osqp_settings(self) -> dict:
+        """The formulation's default settings overridden by the file's ``[mpc.osqp]``."""
+        return {**default_osqp_settings(self.formulation), **self.osqp}
+
+    def weights(self, nx: int, nu: int, *, input_max=None, n_unweighted: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, R) as matrices; Bryson's rule where asked.  Lengths are checked against (nx, nu).
+
+        ``n_unweighted``: the last states (the input-delay buffer) may be left out of the file's
+        list; they get zero weight (they are nilpotent, so the DARE stays solvable).
+        """
+        src = self.source
+        ok = (nx,) if not n_unweighted else (nx, nx - n_unweighted)
+        want = f"{nx}" if not n_unweighted else f"{nx - n_unweighted} (or {nx})"
+        if self.Q is not None:
+            if len(self.Q) not in ok:
+                _fail(src, "mpc.Q", list(self.Q), f"needs {want} entries, one per state")
+            Q = np.diag(np.concatenate([self.Q, np.zeros(nx - len(self.Q))]))
+        else:
+            if len(self.bryson_state_max) not in ok:
+                _fail(src, "mpc.bryson_state_max", list(self.bryson_state_max), f"needs {want} entries, one per state")
+            qd = 1.0 / np.square(self.bryson_state_max)
+            Q = np.diag(np.concatenate([qd, np.zeros(nx - len(qd))]))
+        if self.R is not None:
+            if len(self.R) != nu:
+                _fail(src, "mpc.R", list(self.R), f"needs {nu} entries, one per input")
+            R = np.diag(self.R)
+        else:
+            umax = self.bryson_input_max if self.bryson_input_max is not None else input_max
+            if umax is None:
+                _fail(src, "mpc.bryson_input_max", None, 'required when mpc.R = "bryson" and no input bound is known')
+            umax = np.broadcast_to(np.asarray(umax, float), (nu,))
+            if not np.all(np.isfinite(umax) & (umax > 0)):
+                _fail(src, "mpc.bryson_input_max", umax.tolist(), "must be finite and > 0")
+            R = np.diag(1.0 / np.square(umax))
+        return Q, R
+
+
+# --------------------------------------------------------------------------------------------
+# Runtime: pure step function and stateful controller
+# --------------------------------------------------------------------------------------------
+
+class MpcStep(NamedTuple):
+    """One controller step.  ``u`` is what to apply; check ``fallback``/``status``."""
+    u: np.ndarray              #: (nu,), N m: MPC first move (clipped to bounds) or saturated LQR
+    status: SolverStatus       #: OSQP status of this solve (OSQP_UNSOLVED if the update itself failed)
+    fallback: bool        #: True: u is saturated LQR
+    iterations: int            #: ADMM iterations
+    solve_time: float          #: s, OSQP's own update + solve time (info.run_time)
+    objective: float           #: QP objective (½-scaled cost, deviations), NaN when not solved
+    clip: float                #: N m, largest amount the MPC move was clipped by (solver tolerance)
+    z: np.ndarray | None       #: the QP primal solution (None on fallback)
+    y: np.ndarray | None       #: the QP dual solution (None on fallback)
+
+
+@dataclass(frozen=True)
+class MpcStats:
+    """Counters since the last reset."""
+    steps: int
+    solved: int
+    fallbacks: int
+    by_status: dict            #: status name -> count (all solves)
+    max_clip: float            #: N m, largest clip of an accepted MPC move
+
+
+def _osqp_setup(qp: MpcQp, q, l, u, settings: Mapping) -> osqp.OSQP:
+    solver = osqp.OSQP()
+    s = {"verbose": False, **settings}
+    try:
+        solver.setup(P=qp.P, q=q, A=qp.A, l=l, u=u, **s)
+    except osqp.OSQPException as exc:
+        code = exc.args[0] if exc.args else None
+        name = osqp.SolverError(code).name if code in {e.value for e in osqp.SolverError} else code
+        raise MpcError(f"OSQP setup failed ({name}) with settings {dict(settings)}") from None
+    return solver
+
+
+def _finish(qp: MpcQp, x, res, accepted, *, solve_time=None) -> MpcStep:
+    c = qp.constraints
+    status = SolverStatus(res.info.status_val)
+    z = res.x
+    ok = status in accepted and z is not None and np.all(np.isfinite(z))
+    it, t = int(res.info.iter), float(res.info.run_time if solve_time is None else solve_time)
+    if ok:
+        i0 = qp.u0_index
+        u_mpc = qp.model.u_eq + z[i0:i0 + qp.model.nu]
+        u = np.clip(u_mpc, c.u_min, c.u_max)
+        return MpcStep(u=u, status=status, fallback=False, iterations=it, solve_time=t,
+                       objective=float(res.info.obj_val), clip=float(np.max(np.abs(u - u_mpc))), z=z, y=res.y)
+    u = saturated_lqr(x, qp.K, qp.model.x_eq, qp.model.u_eq, c.u_min, c.u_max)
+    return MpcStep(u=u, status=status, fallback=True, iterations=it, solve_time=t,
+                   objective=math.nan, clip=0.0, z=None, y=None)
+
+
+def solve_mpc(qp: MpcQp, x, *, x_ref=None, osqp_settings: Mapping | None = None,
+              accept_inaccurate: bool = False, warm_start=None) -> MpcStep:
+    """Pure MPC step: a fresh OSQP solve of ``qp`` at state x (optionally warm-started with (z, y)).
+
+    Slow (a full setup each call); the reference that :class:`LinearMpc` is tested against.
+    """
+    settings = {**default_osqp_settings(qp.formulation), **(osqp_settings or {})}
+    q, l, u = qp_vectors(qp, x, x_ref)
+    solver = _osqp_setup(qp, q, l, u, settings)
+    if warm_start is not None:
+        solver.warm_start(x=warm_start[0], y=warm_start[1])
+    res = solver.solve(raise_error=False)
+    return _finish(qp, np.asarray(x, float), res, _OK_INACCURATE if accept_inaccurate else _OK)
+
+
+class LinearMpc:
+    """Stateful MPC: one OSQP solver, set up once, updated and warm-started every step.
+
+    State held (and reset by :meth:`reset`): the solver's warm start, the counters
+    (:attr:`stats`), the current operating point, and the last reference.
+    """
+
+    def __init__(self, qp: MpcQp, *, osqp_settings: Mapping | None = None, accept_inaccurate: bool = False,
+                 warm_start: WarmStart = WarmStart.SHIFTED):
+        if not isinstance(qp, MpcQp):
+            raise MpcError(f"qp: expected an MpcQp (from design_mpc), got {type(qp).__name__}")
+        if not isinstance(warm_start, WarmStart):
+            raise MpcError(f"warm_start = {warm_start!r}: expected a WarmStart")
+        self.warm_start = warm_start
+        self._z_perm, self._y_perm, self._y_last = shift_maps(qp)
+        self._settings = {**default_osqp_settings(qp.formulation), **(osqp_settings or {})}
+        for k in self._settings:
+            if k not in OSQP_SETTING_TYPES:
+                raise MpcError(f"osqp_settings.{k}: unknown OSQP setting")
+        self._accepted = _OK_INACCURATE if accept_inaccurate else _OK
+        self.accept_inaccurate = bool(accept_inaccurate)
+        self.qp = qp
+        q, l, u = qp_vectors(qp, qp.model.x_eq)
+        self._solver = _osqp_setup(qp, q, l, u, self._settings)
+        self._q = q
+        self._l = l.copy()
+        self._u = u.copy()
+        self._has_ref = False
+        self.reset()
+
+    # -- construction from a design file --------------------------------------------------
+    @classmethod
+    def from_settings(cls, model: DiscreteLinearModel, settings: MpcSettings, *, u_min, u_max, tilt,
+                      C_bound=None, w_min=None, w_max=None) -> "LinearMpc":
+        """MPC from an ``[mpc]`` table: the tilt (state index or name) gets ±soft_tilt_deg."""
+        if not isinstance(settings, MpcSettings):
+            raise MpcError(f"settings: expected MpcSettings, got {type(settings).__name__}")
+        i = model.state_index(tilt)
+        C_soft = np.zeros((1, model.nx))
+        C_soft[0, i] = 1.0
+        b = math.radians(settings.soft_tilt_deg)
+        cons = MpcConstraints(u_min=u_min, u_max=u_max, C_bound=C_bound, w_min=w_min, w_max=w_max,
+                              C_soft=C_soft, soft_min=[-b], soft_max=[b])
+        umax = np.minimum(np.abs(cons.u_min - model.u_eq), np.abs(cons.u_max - model.u_eq))
+        Q, R = settings.weights(model.nx, model.nu, input_max=umax)
+        qp = design_mpc(model, cons, Q=Q, R=R, horizon=settings.horizon, soft_penalty=settings.soft_penalty,
+                        formulation=settings.formulation)
+        return cls(qp, osqp_settings=settings.osqp_settings(), accept_inaccurate=settings.accept_inaccurate,
+                   warm_start=settings.warm_start)
+
+    @classmethod
+    def for_vehicle(cls, vehicle, model, settings: "MpcSettings") -> "LinearMpc":
+        """MPC of a vehicle at one operating point: ``model`` is a :class:`DiscreteLinearModel` or a
+        :class:`plants.linearise.LinearModel`; limits from the vehicle (:func:`balance_constraints`),
+        horizon, weights, soft tilt bound and OSQP settings from ``settings``."""
+        if not isinstance(settings, MpcSettings):
+            raise MpcError(f"settings: expected MpcSettings, got {type(settings).__name__}")
+        if not isinstance(model, DiscreteLinearModel):
+            model = DiscreteLinearModel.from_linearisation(model)
+        cons = balance_constraints(vehicle, model, soft_tilt_deg=settings.soft_tilt_deg,
+                                   wheel_speed_fraction=settings.wheel_speed_fraction)
+        umax = np.minimum(np.abs(cons.u_min - model.u_eq), np.abs(cons.u_max - model.u_eq))
+        from plants.linearise import BALANCE_NAMES
+        # States past the balance states are the input-delay buffer (plants.linearise.add_input_delay).
+        n_delay = model.nx - len(BALANCE_NAMES) if model.state_names[:len(BALANCE_NAMES)] == BALANCE_NAMES else 0
+        Q, R = settings.weights(model.nx, model.nu, input_max=umax, n_unweighted=n_delay)
+        qp = design_mpc(model, cons, Q=Q, R=R, horizon=settings.horizon, soft_penalty=settings.soft_penalty,
+                        formulation=settings.formulation)
+        return cls(qp, osqp_settings=settings.osqp_settings(), accept_inaccurate=settings.accept_inaccurate,
+                   warm_start=settings.warm_start)
+
+    @property
+    def osqp_settings(self) -> dict:
+        return dict(self._settings)
+
+    @property
+    def model(self) -> DiscreteLinearModel:
+        return self.qp.model
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.qp.K
+
+    # -- protocol -------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Zero the counters and cold-start the solver: the next step starts from the LQR rollout."""
+        self._steps = 0
+        self._solved = 0
+        self._fallbacks = 0
+        self._by_status: dict[str, int] = {}
+        self._max_clip = 0.0
+        self._last_fallback = False
+        self._cold_start()
+
+    def _cold_start(self):
+        # x = 0, y = 0 (then z = A x = 0): the same as OSQP's osqp_cold_start in C.  The next step
+        # then starts from the LQR rollout at its own state instead (``_cold``).
+        self._solver.warm_start(x=np.zeros(self.qp.n), y=np.zeros(self.qp.m))
+        self._cold = True
+
+    def step(self, x, *, x_ref=None) -> MpcStep:
+        """One control step at the measured state x (absolute); x_ref optional (nx,) or (N, nx)."""
+        qp = self.qp
+        x = np.asarray(x, dtype=float)
+        if x.shape != (qp.model.nx,):
+            raise MpcError(f"x: expected shape ({qp.model.nx},), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise MpcError("x: contains NaN or inf")
+        dx = x - qp.model.x_eq
+        l, u = self._l, self._u
+        # l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0 (only the rows that depend on x̃_0)
+        l[qp.b_rows] = qp.l0[qp.b_rows] + qp.Gl @ dx
+        u[qp.b_rows] = qp.u0[qp.b_rows] + qp.Gu @ dx
+        upd = {"l": l, "u": u}
+        if qp.q_rows.size or x_ref is not None or self._has_ref:
+            q = self._q
+            q[:] = qp.q0
+            # q = q0 + Gq x̃_0 + Hq r̄
+            if qp.q_rows.size:
+                q[qp.q_rows] += qp.Gq @ dx
+            r = _reference_stack(qp, x_ref)
+            if r is not None:
+                q += qp.Hq @ r
+            self._has_ref = r is not None
+            upd["q"] = q
+        try:
+            self._solver.update(**upd)
+            if self._cold:
+                # After a reset or a fallback: start from the (feasible for the dynamics) LQR rollout.
+                self._solver.warm_start(x=lqr_warm_start(qp, x), y=np.zeros(qp.m))
+                self._cold = False
+        except (osqp.OSQPException, ValueError) as exc:
+            return self._record(x, None, f"OSQP update failed: {exc!r}")
+        res = self._solver.solve(raise_error=False)
+        out = self._record(x, res, None)
+        if not out.fallback and self.warm_start is WarmStart.SHIFTED:
+            self._shift(out.z, out.y)
+        return out
+
+    def _shift(self, z, y):
+        """Warm start the next solve from this plan moved one stage on (see :func:`shift_maps`)."""
+        qp = self.qp
+        zn = z[self._z_perm]
+        yn = y[self._y_perm]
+        yn[self._y_last] = 0.0
+        m, N = qp.model, qp.horizon
+        if qp.formulation is Formulation.SPARSE:
+            nx, nu = m.nx, m.nu
+            xN = z[(N - 1) * nx:N * nx]
+            # last stage by the LQR: ũ_{N−1} = −K x̃_N, x̃_{N+1} = A x̃_N + B ũ_{N−1}
+            uN = -qp.K @ xN
+            zn[N * nx + (N - 1) * nu:N * (nx + nu)] = uN
+            zn[(N - 1) * nx:N * nx] = m.A @ xN + m.B @ uN
+        self._solver.warm_start(x=zn, y=yn)
+
+    def _record(self, x, res, error) -> MpcStep:
+        qp = self.qp
+        self._steps += 1
+        if res is None:
+            c = qp.constraints
+            out = MpcStep(u=saturated_lqr(x, qp.K, qp.model.x_eq, qp.model.u_eq, c.u_min, c.u_max),
+                          status=SolverStatus.OSQP_UNSOLVED, fallback=True, iterations=0, solve_time=0.0,
+                          objective=math.nan, clip=0.0, z=None, y=None)
+        else:
+            out = _finish(qp, x, res, self._accepted)
+        name = out.status.name
+        self._by_status[name] = self._by_status.get(name, 0) + 1
+        if out.fallback:
+            self._fallbacks += 1
+            self._cold_start()
+            # One WARNING per run of consecutive fallbacks (the counts are in ``stats``), so a
+            # solver that keeps failing does not flood the log at the control rate.
+            if not self._last_fallback:
+                log.warning("MPC step %d: %s (%d iterations); saturated LQR used instead (fallback %d of %d steps)",
+                            self._steps, error or name, out.iterations, self._fallbacks, self._steps)
+        elif self._last_fallback:
+            log.info("MPC step %d: solved again after fallback (%d fallbacks in %d steps)",
+                     self._steps, self._fallbacks, self._steps)
+        self._last_fallback = out.fallback
+        if not out.fallback:
+            self._solved += 1
+            self._max_clip = max(self._max_clip, out.clip)
+        return out
+
+    @property
+    def stats(self) -> MpcStats:
+        return MpcStats(steps=self._steps, solved=self._solved, fallbacks=self._fallbacks,
+                        by_status=dict(self._by_status), max_clip=self._max_clip)
+
+    # -- gain scheduling --------------------------------------------------------------------
+    def set_operating_point(self, model: DiscreteLinearModel) -> None:
+        """Switch to a new (A, B, x_eq, u_eq) of the same size: new DARE/K, matrices pushed into OSQP.
+
+        Weights, horizon, constraints and formulation are kept.  The sparsity pattern is fixed
+        by construction (dense A, B, P_N blocks), so OSQP refactors once and keeps its setup.
+        """
+        old = self.qp
+        if not isinstance(model, DiscreteLinearModel):
+            raise MpcError(f"model: expected a DiscreteLinearModel, got {type(model).__name__}")
+        if (model.nx, model.nu) != (old.model.nx, old.model.nu):
+            raise MpcError(f"model: expected nx = {old.model.nx}, nu = {old.model.nu}; got {model.nx}, {model.nu}")
+        new = design_mpc(model, old.constraints, Q=old.Q, R=old.R, horizon=old.horizon,
+                         soft_penalty=old.soft_penalty, formulation=old.formulation)
+        for name in ("P", "A"):
+            a, b = getattr(old, name), getattr(new, name)
+            if not (np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)):
+                raise RuntimeError(f"{name}: sparsity pattern changed on an operating-point update")  # a bug here
+        if not np.array_equal(old.b_rows, new.b_rows):
+            raise RuntimeError("x0-dependent rows changed on an operating-point update")
+        self._solver.update(Px=new.P.data, Ax=new.A.data)
+        self.qp = new
+        self._l[:] = new.l0
+        self._u[:] = new.u0
