@@ -168,6 +168,10 @@ def derived_expressions(model):
 ROLLING_INDEPENDENT = (0, 4, 5, 6)     # ν = (v, Ω, θ̇, ω_f) among the 9 speeds
 ROLLING_DEPENDENT = (1, 7, 8)          # v_lat, ω_L, ω_R (v_z, φ̇ are held at zero)
 REACTION_ROWS = (1, 2, 3, 7, 8)        # rows of the residual that give the contact forces
+# Arguments of the generated fast-path functions: sin θ, cos θ, the 7 speeds of plants/state.py (in
+# the 9-speed names of SPEED_NAMES: u1 v, u2 v_lat, u5 Ω, u6 θ̇, u7 ω_f, u8 ω_L, u9 ω_R) and the motor
+# torques; ``nd0..nd3`` are the independent accelerations ν̇ and ``Q0..Q8`` a generalised force.
+FAST_SPEEDS = (0, 1, 4, 5, 6, 7, 8)
 
 
 def rolling_basis(P):
@@ -184,18 +188,166 @@ def rolling_basis(P):
     return T
 
 
-def rolling_expressions(model, ex=None):
-    """Expressions of the rolling fast path (all functions of θ and the parameters only).
+def rolling_symbols():
+    """Plain symbols of the fast-path functions (see FAST_SPEEDS)."""
+    return dict(st=sm.Symbol("st", real=True), ct=sm.Symbol("ct", real=True),
+                tau=sm.symbols("tau_L tau_R tau_f", real=True), nd=sm.symbols("nd0:4", real=True),
+                Q=sm.symbols("Q0:9", real=True), beta=sm.Symbol("beta", real=True))
 
-    ``Mr`` = Tᵀ M T (4×4, reduced mass matrix); ``MT_rows`` = rows ``REACTION_ROWS`` of M T (5×4);
-    ``Md`` = columns ``ROLLING_DEPENDENT`` of M (9×3), for the Baumgarte term M w.
+
+def rolling_expressions(model, ex=None):
+    """The rolling fast path (both wheels rolling, no hold) as explicit expressions.
+
+    With u the 9 speeds, T = :func:`rolling_basis`, τ₉ = τ_f e₇ + τ_L e₈ + τ_R e₉ (the motor torques
+    are unit generalised forces) and Q a further generalised force (the hull contact):
+
+        s_xL = v − dΩ − r(θ̇ + ω_L),  s_xR = v + dΩ − r(θ̇ + ω_R),  s_y = v_lat      (contact slip)
+        w = (v̇_lat, ω̇_L, ω̇_R)_corr = (−β s_y, β s_xL / r, β s_xR / r)           (Baumgarte: J u̇ = −β J u)
+        y = f + τ₉ + Q − M_d w                          (M_d: the columns ROLLING_DEPENDENT of M)
+        (Tᵀ M T) ν̇ = Tᵀ y                              (Kane's nonholonomic equations)
+        u̇ = T ν̇ + w
+        ρ = M u̇ − f − τ₉ − Q = Jᵀ F                    (rows REACTION_ROWS carry the contact forces)
+        λ_xL = −ρ_ωL / r,  λ_xR = −ρ_ωR / r,  λ_y = ρ_vlat,
+        N_L + N_R = ρ_vz,  N_L − N_R = (ρ_φ̇ − r λ_y) / d
+
+    The flywheel row of Tᵀ M T couples only with Ω (a₃₀ = a₃₂ = 0: the rotor's absolute spin is
+    ω_f + Ω cos θ), so ω̇_f is eliminated first (Schur complement) and a 3×3 SPD system remains:
+
+        a₁₁' = a₁₁ − a₃₁² / a₃₃,   g₁' = g₁ − (a₃₁ / a₃₃) g₃,   ω̇_f = (g₃ − a₃₁ Ω̇) / a₃₃
+
+    Returns a dict of lists: ``terms`` = (g₀, g₁', g₂) at Q = 0 followed by the lower triangle of the
+    3×3 matrix (a₀₀, a₁₀, a₁₁', a₂₀, a₂₁, a₂₂) (9); ``dep`` = (v̇_lat, ω̇_L, ω̇_R, ω̇_f) in terms of
+    (v̇, Ω̇, θ̈) = (nd0, nd1, nd2) (4); ``contact`` = (N_L + N_R, N_L − N_R, λ_xL, λ_xR, λ_y, s_xL,
+    s_xR, s_y) at Q = 0 in terms of ν̇ = (nd0..nd3) (8); and the parts linear in Q: ``hull_terms``
+    (added to g₀, g₁', g₂ and to ω̇_f, 4) and ``hull_contact`` (added to the first five of ``contact``).
+    θ enters through ``st``, ``ct``.
     """
     ex = derived_expressions(model) if ex is None else ex
-    M = ex["M"]
-    T = rolling_basis(model["P"])
-    MT = M * T
-    return dict(T=T, Mr=T.T * MT, MT_rows=MT[list(REACTION_ROWS), :], Md=M[:, list(ROLLING_DEPENDENT)],
-                theta=ex["theta"])
+    sy = rolling_symbols()
+    M, f, u = ex["M"], ex["f"], ex["u"]
+    P = model["P"]
+    r, d = P["r"], P["d"]
+    beta = sy["beta"]
+    tL, tR, tF = sy["tau"]
+    Qv = sm.Matrix(sy["Q"])
+    T = rolling_basis(P)
+    s_xL = u[0] - d * u[4] - r * u[5] - r * u[7]
+    s_xR = u[0] + d * u[4] - r * u[5] - r * u[8]
+    s_y = u[1]
+    w = sm.Matrix([-beta * s_y, beta * s_xL / r, beta * s_xR / r])
+    tau9 = sm.Matrix([0, 0, 0, 0, 0, 0, tF, tL, tR])
+    y = f + tau9 - M[:, list(ROLLING_DEPENDENT)] * w
+    Mr = T.T * M * T
+    g = T.T * y
+    gQ = T.T * Qv
+    if sm.simplify(Mr[3, 0]) != 0 or sm.simplify(Mr[3, 2]) != 0:
+        raise RuntimeError("rolling mass matrix: the flywheel row is expected to couple with Ω only")
+    ratio = sm.cancel(Mr[3, 1] / Mr[3, 3])
+    nd = sy["nd"]
+    # Schur complement of the flywheel row.
+    A3 = [Mr[0, 0], Mr[1, 0], Mr[1, 1] - ratio * Mr[3, 1], Mr[2, 0], Mr[2, 1], Mr[2, 2]]
+    g3 = [g[0], g[1] - ratio * g[3], g[2]]
+    wf_dot = (g[3] - Mr[3, 1] * nd[1]) / Mr[3, 3]
+    ud = T * sm.Matrix(nd)
+    for k, i in enumerate(ROLLING_DEPENDENT):
+        ud[i] += w[k]
+
+    def forces(rho):
+        rl, rz, rp, rL, rR = rho
+        ly = rl
+        return [rz, (rp - r * ly) / d, -rL / r, -rR / r, ly]
+    rho = M * ud - f - tau9
+    trig = {sm.sin(ex["theta"]): sy["st"], sm.cos(ex["theta"]): sy["ct"]}
+    sub = lambda e: sm.sympify(e).subs(trig)   # noqa: E731
+    return dict(
+        terms=[sub(e) for e in g3 + A3],
+        dep=[sub(ud[i]) for i in ROLLING_DEPENDENT] + [sub(wf_dot)],
+        contact=[sub(e) for e in forces([rho[k] for k in REACTION_ROWS])] + [s_xL, s_xR, s_y],
+        hull_terms=[sub(e) for e in (gQ[0], gQ[1] - ratio * gQ[3], gQ[2], gQ[3] / Mr[3, 3])],
+        hull_contact=forces([-Qv[k] for k in REACTION_ROWS]),
+        T=T, symbols=sy)
+
+
+class _Hoister:
+    """Rewrites state-and-parameter expressions as Σ (state monomial) · κ(parameters).
+
+    Each expression is expanded as a polynomial in the state symbols, reduced modulo
+    sin²θ + cos²θ − 1 (normal form: powers of cos θ, at most one sin θ), and every distinct
+    parameter coefficient (up to sign) becomes a symbol κ_j.  The κ_j are evaluated once per plant
+    model (``rolling_coefficients``); the per-evaluation code is only the state polynomial.
+    """
+
+    def __init__(self, state_syms, st, ct):
+        self.X = list(state_syms)
+        self.st, self.ct = st, ct
+        self.defs = []          # (κ symbol, coefficient expression)
+        self._index = {}
+
+    def kappa(self, c):
+        c = sm.expand(c)
+        if c.is_Number:
+            return c
+        if c.free_symbols & set(self.X) or c.has(sm.sin, sm.cos):
+            raise RuntimeError(f"coefficient {c} is not parameter-only")
+        if c in self._index:
+            return self._index[c]
+        neg = sm.expand(-c)
+        if neg in self._index:
+            return -self._index[neg]
+        k = sm.Symbol(f"k{len(self.defs)}", real=True)
+        self._index[c] = k
+        self.defs.append((k, c))
+        return k
+
+    def __call__(self, e):
+        e = sm.expand(sm.sympify(e))
+        if e == 0:
+            return sm.S(0)
+        X = self.X
+        _, rem = sm.reduced(e, [self.st**2 + self.ct**2 - 1], *X)
+        by_q, by_k = {}, {}
+        for mon, co in sm.Poly(rem, *X).terms():
+            trig = self.st**mon[0] * self.ct**mon[1]
+            q = sm.Mul(*[x**k for x, k in zip(X[2:], mon[2:])])
+            k = self.kappa(co)
+            if trig == 1 and not k.is_Number:
+                # κ · q terms with a shared κ: κ (q₁ ± q₂ …) saves multiplications.
+                sign, ks = (-1, -k) if k.could_extract_minus_sign() else (1, k)
+                by_k.setdefault(ks, []).append(sign * q)
+            else:
+                by_q.setdefault(q, []).append(k * trig)
+        # Group the rest by the non-trigonometric monomial, q · (Σ κ · trig), and monomials that share
+        # the same inner polynomial (up to sign) as (q₁ ± q₂) · P.
+        by_inner = {}
+        for q, ts in by_q.items():
+            inner = sm.Add(*ts)
+            if inner.could_extract_minus_sign():
+                inner, q = -inner, -q
+            by_inner.setdefault(inner, []).append(q)
+        out = [ks * sm.Add(*qs) for ks, qs in by_k.items()]
+        out += [sm.Add(*qs) * inner for inner, qs in by_inner.items()]
+        return sm.Add(*out)
+
+
+def rolling_fast_functions(model, ex=None):
+    """Hoisted fast-path expressions: dict name -> (argument names, expressions), and the κ definitions."""
+    rx = rolling_expressions(model, ex)
+    sy = rx["symbols"]
+    u = sm.symbols("u1:10", real=True)
+    speeds = [u[i] for i in FAST_SPEEDS]
+    X = [sy["st"], sy["ct"], *speeds, *sy["tau"], *sy["nd"], *sy["Q"]]
+    h = _Hoister(X, sy["st"], sy["ct"])
+    base = ["st", "ct"] + [str(s) for s in speeds] + [str(t) for t in sy["tau"]]
+    nd = [str(s) for s in sy["nd"]]
+    Q = [str(s) for s in sy["Q"]]
+    funcs = {
+        "rolling_terms": (base, [h(e) for e in rx["terms"]]),
+        "rolling_dependent": (base + nd[:3], [h(e) for e in rx["dep"]]),
+        "rolling_contact": (base + nd, [h(e) for e in rx["contact"]]),
+        "rolling_hull_terms": (["st", "ct"] + Q, [h(e) for e in rx["hull_terms"]]),
+        "rolling_hull_contact": (Q, [h(e) for e in rx["hull_contact"]]),
+    }
+    return funcs, h.defs
 
 
 # --- code generation --------------------------------------------------------------------------
@@ -214,6 +366,7 @@ SPEED_NAMES = {speeds!r}
 ROLLING_INDEPENDENT = {rind!r}
 ROLLING_DEPENDENT = {rdep!r}
 REACTION_ROWS = {rrows!r}
+FAST_SPEEDS = {fast!r}
 
 '''
 
@@ -226,6 +379,37 @@ def _emit(name, args, exprs, pnames):
     lines.append("    sin, cos = B.sin, B.cos")
     for i, n in enumerate(pnames):
         lines.append(f"    {n} = p[{i}]")
+    for sym, e in repl:
+        lines.append(f"    {sym} = {printer.doprint(e)}")
+    lines.append("    return [" + ", ".join(printer.doprint(e) for e in red) + "]")
+    return "\n".join(lines) + "\n\n\n"
+
+
+def _emit_coefficients(kdefs, pnames):
+    """``rolling_coefficients(p, beta)``: the κ_j of :class:`_Hoister`, parameters only."""
+    repl, red = sm.cse([c for _, c in kdefs], symbols=sm.numbered_symbols("c"), optimizations="basic")
+    printer = _Printer()
+    used = set().union(*(sm.sympify(e).free_symbols for _, e in repl), *(e.free_symbols for e in red))
+    lines = ["def rolling_coefficients(p, beta):",
+             '    """κ (list of N_COEFFICIENTS): parameter-only coefficients of the rolling_* functions."""']
+    for i, n in enumerate(pnames):
+        if sm.Symbol(n, real=True) in used:
+            lines.append(f"    {n} = p[{i}]")
+    for sym, e in repl:
+        lines.append(f"    {sym} = {printer.doprint(e)}")
+    lines.append("    return [" + ", ".join(printer.doprint(e) for e in red) + "]")
+    return f"N_COEFFICIENTS = {len(kdefs)}\n\n\n" + "\n".join(lines) + "\n\n\n"
+
+
+def _emit_fast(name, args, exprs):
+    """A fast-path function of the state arguments and the coefficient list ``k``."""
+    repl, red = sm.cse(exprs, symbols=sm.numbered_symbols("t"), optimizations="basic")
+    printer = _Printer()
+    used = set().union(*(sm.sympify(e).free_symbols for _, e in repl), *(sm.sympify(e).free_symbols for e in red))
+    ks = sorted((s for s in used if s.name.startswith("k") and s.name[1:].isdigit()), key=lambda s: int(s.name[1:]))
+    lines = [f"def {name}({', '.join(args)}, k):"]
+    for ksym in ks:
+        lines.append(f"    {ksym.name} = k[{ksym.name[1:]}]")
     for sym, e in repl:
         lines.append(f"    {sym} = {printer.doprint(e)}")
     lines.append("    return [" + ", ".join(printer.doprint(e) for e in red) + "]")
@@ -268,18 +452,18 @@ def generate(path: Path | None = None) -> str:
     pn = list(PARAM_NAMES)
     ua = ["theta"] + [str(s) for s in us]
     src = _HEADER.format(params=PARAM_NAMES, speeds=SPEED_NAMES, rind=ROLLING_INDEPENDENT,
-                         rdep=ROLLING_DEPENDENT, rrows=REACTION_ROWS)
+                         rdep=ROLLING_DEPENDENT, rrows=REACTION_ROWS, fast=FAST_SPEEDS)
     src += _emit("mass_matrix", ["theta"], list(ex["M"]), pn)
     src += _emit("forcing", ua, list(ex["f"]), pn)
     src += _emit("point_jacobian", ["theta", "p_x", "p_y", "p_z"], list(ex["Jp"]), pn)
     src += _emit("point_height", ["theta", "p_x", "p_y", "p_z"], [ex["hP"]], pn)
     src += _emit("energy", ua + ["z_O"], [ex["T"], ex["V"]], pn)
     src += _emit("momentum", ua, ex["lin"] + [ex["HO_z"]], pn)
-    # Rolling fast path (row-major flat lists).
-    rx = rolling_expressions(model, ex)
-    src += _emit("rolling_mass_matrix", ["theta"], list(rx["Mr"]), pn)
-    src += _emit("rolling_reaction_matrix", ["theta"], list(rx["MT_rows"]), pn)
-    src += _emit("dependent_mass_columns", ["theta"], list(rx["Md"]), pn)
+    # Rolling fast path: parameter-only coefficients κ, then polynomials in the state and κ.
+    funcs, kdefs = rolling_fast_functions(model, ex)
+    src += _emit_coefficients(kdefs, pn)
+    for name, (args, exprs) in funcs.items():
+        src += _emit_fast(name, args, exprs)
     # Only used (and thus only generated) speeds appear; u3, u4 are substituted to 0 already.
     if path is not None:
         path.write_text(src)

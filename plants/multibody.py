@@ -111,16 +111,87 @@ class Hold:
                 raise InputError(f"Hold: index {i} is not a speed of plants.state")
 
 
-@dataclass
+_R_IDX = dyn.PARAM_NAMES.index("r")
+_D_IDX = dyn.PARAM_NAMES.index("d")
+_TAU_FLR = [S.TAU_FW, S.TAU_WL, S.TAU_WR]   # input columns in the order of the state rows 10:13
+
+
+def _hull_free_interval(corners, r):
+    """(2, n) rad: the pitch interval (lo, hi) around θ = 0 in which no hull corner is below the floor.
+
+    Corner (x, z) (body frame) with the wheels on the floor is at height r + z cos θ − x sin θ =
+    r + ρ cos(θ + φ), ρ = √(x² + z²), φ = atan2(x, z); it is below the floor while θ + φ lies in
+    (π − w, π + w) mod 2π, w = arccos(r / ρ) (never if ρ ≤ r).  The interval is shrunk by 1e-9 rad
+    against rounding; lo = hi = 0 if a corner is below the floor upright.
+    """
+    x, z = corners[:, :, 0], corners[:, :, 2]
+    rho = np.hypot(x, z)
+    phi = np.arctan2(x, z)
+    w = np.arccos(np.clip(r[:, None] / np.maximum(rho, 1e-300), -1.0, 1.0))
+    touch = rho > r[:, None]
+    two_pi = 2.0 * np.pi
+    start = np.mod(np.pi - w - phi, two_pi)        # first contact going up from θ = 0
+    end = np.mod(-(np.pi + w - phi), two_pi)       # first contact going down, as a positive distance
+    hi = np.min(np.where(touch, start, np.inf), axis=1)
+    lo = -np.min(np.where(touch, end, np.inf), axis=1)
+    inside = np.any(touch & (np.mod(phi + w - np.pi, two_pi) < 2 * w), axis=1)   # 0 inside a contact arc
+    hi = np.where(inside, 0.0, np.minimum(hi, 4 * np.pi) - 1e-9)
+    lo = np.where(inside, 0.0, np.maximum(lo, -4 * np.pi) + 1e-9)
+    return np.stack([lo, hi])
+
+
+@dataclass(frozen=True)
 class PlantModel:
-    """Per-trial parameters of a batch of n plants (arrays with a leading trial axis)."""
-    p: np.ndarray            #: (n, NP) dynamics parameters
+    """Per-trial parameters of a batch of n plants (arrays with a leading trial axis).
+
+    ``p`` and ``corners`` are stored read-only: the parameter-only coefficients κ of the rolling
+    fast path (``dynamics.rolling_coefficients``) and the hull's bounding box are computed from them
+    once, here.  To change parameters build a new model (``dataclasses.replace``).  ``mu``,
+    ``tau_max`` and ``speed_max`` are read at every evaluation.
+    """
+    p: np.ndarray            #: (n, NP) dynamics parameters (SI, order dynamics.PARAM_NAMES)
     mu: np.ndarray           #: (n,) friction coefficient
     tau_max: np.ndarray      #: (n, 3) N m, motor torque limits (left, right, flywheel)
     speed_max: np.ndarray    #: (n, 3) rad/s, motor speed limits
     corners: np.ndarray      #: (n, 8, 3) m, hull corners, body frame
     contact: ContactSettings = field(default_factory=ContactSettings)
-    speed_taper: float = 0.05
+    speed_taper: float = 0.05  #: fraction of the speed limit over which the driving torque tapers to 0
+    kappa: tuple = field(init=False, repr=False, compare=False)          #: κ_j, each (n,), read-only
+    hull_free: np.ndarray = field(init=False, repr=False, compare=False)  #: (2, n) rad: no hull contact for lo < θ < hi
+    motor_t: tuple = field(init=False, repr=False, compare=False)        #: (τ_max, ω_max, 1/(taper ω_max)), each (3, n), rows (f, L, R)
+
+    def __post_init__(self):
+        p = np.array(self.p, dtype=float)
+        if p.ndim != 2 or p.shape[1] != NP or p.shape[0] < 1:
+            raise InputError(f"PlantModel.p: shape {p.shape}: must be (n, {NP}) with n >= 1")
+        n = p.shape[0]
+        if not np.all(np.isfinite(p)):
+            raise InputError("PlantModel.p: must be finite")
+        arrays = {"p": p}
+        for name, shape in (("corners", (n, 8, 3)), ("tau_max", (n, 3)), ("speed_max", (n, 3))):
+            a = np.array(getattr(self, name), dtype=float)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise InputError(f"PlantModel.{name}: shape {a.shape}: must be finite, shape {shape}")
+            arrays[name] = a
+        if np.shape(self.mu) != (n,):
+            raise InputError(f"PlantModel.mu: shape {np.shape(self.mu)}: must be ({n},)")
+        if not (0 < self.speed_taper <= 1):
+            raise InputError(f"PlantModel.speed_taper = {self.speed_taper!r}: must be in (0, 1]")
+        if not np.all(arrays["speed_max"] > 0):
+            raise InputError("PlantModel.speed_max: must be > 0")
+        for name, a in arrays.items():
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        kap = tuple(np.broadcast_to(np.asarray(c, dtype=float), (n,)).copy()
+                    for c in dyn.rolling_coefficients(np.ascontiguousarray(p.T), self.contact.baumgarte))
+        smax = np.ascontiguousarray(arrays["speed_max"][:, _TAU_FLR].T)
+        motor = (np.ascontiguousarray(arrays["tau_max"][:, _TAU_FLR].T), smax, 1.0 / (self.speed_taper * smax))
+        free = _hull_free_interval(arrays["corners"], p[:, _R_IDX])
+        for a in (*kap, *motor, free):
+            a.setflags(write=False)
+        object.__setattr__(self, "kappa", kap)
+        object.__setattr__(self, "motor_t", motor)
+        object.__setattr__(self, "hull_free", free)
 
     @property
     def n(self) -> int:
@@ -184,30 +255,42 @@ def _mass_forcing(theta, u9, p):
     return M.reshape(n, 9, 9), f
 
 
-def _hull_forces(theta, u9, p, model: PlantModel):
-    """Generalised hull-contact force (n, 9) and the total normal force on the hull (n,)."""
+def _hull_forces(theta, u9, p, corners, mu, contact: ContactSettings):
+    """Generalised hull-contact force (n, 9) and the total normal force on the hull (n,).
+
+    Each corner c below the floor (penetration δ = −(r + height) > 0) pushes with
+    F_n = max(0, k δ − c_d ż) and drags with the regularised Coulomb force −μ F_n v_t / √(|v_t|² + v_ε²)
+    (v = J_c u its heading-frame velocity); Q = Σ_c J_cᵀ F_c.  Computed with corners on the first
+    axis, (8, n), from the generated point Jacobian (its literal zeros skipped).
+    """
     n = theta.shape[0]
-    c = model.contact
-    cx, cy, cz = (model.corners[:, :, k] for k in range(3))
-    th = theta[:, None]
-    pt = p.T[:, :, None]
-    r = _pget(p, "r")[:, None]
-    h = r + dyn.point_height(th, cx, cy, cz, pt, NUMPY)[0]
+    cx, cy, cz = (np.ascontiguousarray(corners[:, :, k].T) for k in range(3))   # (8, n)
+    pt = np.ascontiguousarray(p.T)
+    h = pt[_R_IDX] + dyn.point_height(theta, cx, cy, cz, pt, NUMPY)[0]
     pen = -h
+    touching = pen > 0
+    rows = np.flatnonzero(touching.any(axis=1))
+    if not len(rows):
+        return np.zeros((n, 9)), np.zeros(n)
+    if len(rows) < 8:
+        # Only the corners that touch in some trial (typically the 2 or 4 of one edge or face).
+        cx, cy, cz, pen, touching = cx[rows], cy[rows], cz[rows], pen[rows], touching[rows]
+    c = contact
+    ut = np.ascontiguousarray(u9.T)                        # (9, n)
+    Jl = dyn.point_jacobian(theta, cx, cy, cz, pt, NUMPY)   # 27 entries: rows x, y, z of J_c (3 × 9)
+    # v_k = Σ_j J_kj u_j   (k = x, y, z heading-frame components)
+    vel = [_dot(Jl[9 * k:9 * k + 9], ut) for k in range(3)]
+    # F_n = max(0, k δ − c_d ż) where touching
+    Fn = np.where(touching, np.maximum(0.0, c.hull_stiffness * pen - c.hull_damping * vel[2]), 0.0)
+    scale = mu * Fn / np.sqrt(vel[0] * vel[0] + vel[1] * vel[1] + c.slip_velocity**2)
+    F = (-vel[0] * scale, -vel[1] * scale, Fn)
+    # Q_j = Σ_c Σ_k J_kj F_k
     Q = np.zeros((n, 9))
-    if not np.any(pen > 0):
-        return Q, np.zeros(n)
-    Jl = dyn.point_jacobian(th, cx, cy, cz, pt, NUMPY)   # 27 entries, each (n, 8)
-    J = np.empty((n, 8, 3, 9))
-    for k, e in enumerate(Jl):
-        J[:, :, k // 9, k % 9] = e
-    vel = np.einsum("nckj,nj->nck", J, u9)
-    Fn = np.where(pen > 0, np.maximum(0.0, c.hull_stiffness * pen - c.hull_damping * vel[:, :, 2]), 0.0)
-    vt = vel[:, :, :2]
-    scale = model.mu[:, None] * Fn / np.sqrt(np.sum(vt * vt, axis=2) + c.slip_velocity**2)
-    F = np.concatenate([-vt * scale[:, :, None], Fn[:, :, None]], axis=2)
-    Q = np.einsum("nckj,nck->nj", J, F)
-    return Q, Fn.sum(axis=1)
+    for j in range(9):
+        col = _dot([Jl[9 * k + j] for k in range(3)], F)
+        if not _is_zero(col):
+            Q[:, j] = np.sum(col, axis=0)       # every F_k is (8, n), so col is too
+    return Q, Fn.sum(axis=0)
 
 
 def wheel_contact_jacobian(p):
@@ -260,7 +343,7 @@ def rhs_general(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, 
     M, f = _mass_forcing(theta, u9, p)
     tau = motor_torque(tau_cmd, motor_speeds(x), model.tau_max, model.speed_max, model.speed_taper)
     if model.contact.hull:
-        Qh, hullN = _hull_forces(theta, u9, p, model)
+        Qh, hullN = _hull_forces(theta, u9, p, model.corners, model.mu, model.contact)
         f = f + Qh
     else:
         hullN = np.zeros(n)
@@ -345,7 +428,13 @@ def update_stick(stick, aux: Aux, mu, stick_velocity):
 
 
 def rk4_step(x, tau_cmd, stick, model: PlantModel, dt, hold=None, mu_override=None):
-    """One RK4 step with frozen contact modes; returns (x_next, aux at the start of the step)."""
+    """One RK4 step with frozen contact modes; returns (x_next, aux at the start of the step).
+
+    All trials rolling without a hold: the fast path in the transposed layout (:func:`_rk4_rolling`);
+    otherwise four evaluations of :func:`rhs`.
+    """
+    if (hold is None or not len(hold.speeds)) and stick.all():
+        return _rk4_rolling(x, tau_cmd, model, dt)
     k1, aux = rhs(x, tau_cmd, stick, model, hold, mu_override=mu_override)
     k2, _ = rhs(x + 0.5 * dt * k1, tau_cmd, stick, model, hold, mu_override=mu_override)
     k3, _ = rhs(x + 0.5 * dt * k2, tau_cmd, stick, model, hold, mu_override=mu_override)
@@ -479,7 +568,8 @@ def momentum(x, p):
 #
 # With both wheels sticking and no hold, the contact constraints leave the 4 independent speeds
 # ν = (v, Ω, θ̇, ω_f); the dependent ones are v_lat = 0, ω_L = (v − dΩ)/r − θ̇, ω_R = (v + dΩ)/r − θ̇
-# (plants/state.py).  With u = T ν + (dependent part) (T from plants/derive.py, J T = 0):
+# (plants/state.py).  plants/derive.py (``rolling_expressions``) projects the 9-speed equations onto
+# them with T (u = T ν + w, J T = 0):
 #
 #     w        = (v̇_lat, ω̇_L, ω̇_R)_corr = (−β s_y, β s_xL / r, β s_xR / r)    (J w = −β J u)
 #     (Tᵀ M T) ν̇ = Tᵀ (f + Q_hull + τ − M w)
@@ -489,13 +579,15 @@ def momentum(x, p):
 #     N_L + N_R = ρ_vz,  N_L − N_R = (ρ_φ̇ − r λ_y) / d
 #
 # s_xL, s_xR, s_y are the contact slip velocities, so a state slightly off the constraint converges
-# back at the Baumgarte rate β exactly as in the general path.  One 4×4 SPD solve (unrolled LDLᵀ,
-# elementwise over the trial axis) replaces the 13×13 LU of the general path; tests/test_fastpath.py
-# checks ẋ and Aux against rhs_general to ~1e-10.  The core below uses only arithmetic and the
-# backend's sin/cos, so plants/compiled.py evaluates the same code on CasADi symbols.
+# back at the Baumgarte rate β exactly as in the general path.  The generated code is a polynomial
+# in sin θ, cos θ, the speeds and the torques whose parameter-only coefficients κ are evaluated once
+# per PlantModel; one 4×4 SPD solve (unrolled LDLᵀ, elementwise over the trial axis, literal zeros
+# of Tᵀ M T skipped) replaces the 13×13 LU of the general path.  The evaluation works on the
+# transposed state (13, n) so every quantity is one contiguous row; the integrator (rk4_step) keeps
+# that layout through the four stages and computes the contact forces (Aux) only at the first.
+# tests/test_derive.py and tests/test_multibody.py check ẋ and Aux against rhs_general and against
+# an independent KanesMethod with the nonholonomic rolling constraints.
 
-_R_IDX = dyn.PARAM_NAMES.index("r")
-_D_IDX = dyn.PARAM_NAMES.index("d")
 
 
 def _is_zero(c):
@@ -504,87 +596,79 @@ def _is_zero(c):
 
 
 def _dot(coeffs, vals):
-    """Σ c_i v_i skipping literal-zero coefficients (saves array operations); 0.0 if all are zero."""
-    acc = None
+    """Σ c_i v_i skipping literal-zero coefficients (saves array operations); 0 if all are zero."""
+    acc = 0
     for c, v in zip(coeffs, vals):
-        if _is_zero(c) or _is_zero(v):
-            continue
-        term = c * v
-        acc = term if acc is None else acc + term
-    return 0.0 if acc is None else acc
+        if not (_is_zero(c) or _is_zero(v)):
+            term = v if (isinstance(c, (int, float)) and c == 1) else c * v
+            acc = term if _is_zero(acc) else acc + term
+    return acc
 
 
-def solve_spd4(A, b):
-    """Solve A x = b for a symmetric positive definite 4×4 A by an unrolled LDLᵀ factorisation.
+def _mul(a, b):
+    return 0 if _is_zero(a) or _is_zero(b) else a * b
 
-    ``A`` is a flat row-major list of 16 entries (only the lower triangle is read), ``b`` a list of 4;
-    entries may be numpy arrays (elementwise over trials), floats or CasADi symbols.  No pivoting is
-    needed for SPD matrices (the rolling mass matrix Tᵀ M T is one: M is, and T has full rank).
+
+def _sub(a, b):
+    if _is_zero(b):
+        return a
+    return -b if _is_zero(a) else a - b
+
+
+def solve_spd3(A, b):
+    """Solve A x = b for a symmetric positive definite 3×3 A by an unrolled LDLᵀ factorisation.
+
+    ``A`` is the lower triangle, row-major: (a00, a10, a11, a20, a21, a22); ``b`` a list of 3.
+    Entries may be numpy arrays (elementwise over trials), floats or CasADi symbols.  No pivoting
+    is needed for SPD matrices (the reduced rolling mass matrix is one: M is, T has full rank, and
+    a Schur complement of an SPD matrix is SPD).
     """
-    a = lambda i, j: A[4 * i + j]   # noqa: E731
-    # A = L D Lᵀ, column by column.
-    D0 = a(0, 0)
-    L10, L20, L30 = a(1, 0) / D0, a(2, 0) / D0, a(3, 0) / D0
-    D1 = a(1, 1) - L10 * a(1, 0)
-    L21 = (a(2, 1) - L20 * a(1, 0)) / D1
-    L31 = (a(3, 1) - L30 * a(1, 0)) / D1
-    D2 = a(2, 2) - L20 * a(2, 0) - L21 * L21 * D1
-    L32 = (a(3, 2) - L30 * a(2, 0) - L31 * L21 * D1) / D2
-    D3 = a(3, 3) - L30 * a(3, 0) - L31 * L31 * D1 - L32 * L32 * D2
-    # L y = b
-    y0 = b[0]
-    y1 = b[1] - L10 * y0
-    y2 = b[2] - L20 * y0 - L21 * y1
-    y3 = b[3] - L30 * y0 - L31 * y1 - L32 * y2
-    # D Lᵀ x = y
-    x3 = y3 / D3
-    x2 = y2 / D2 - L32 * x3
-    x1 = y1 / D1 - L21 * x2 - L31 * x3
-    x0 = y0 / D0 - L10 * x1 - L20 * x2 - L30 * x3
-    return [x0, x1, x2, x3]
+    a00, a10, a11, a20, a21, a22 = A
+    # A = L D Lᵀ:  D_j = a_jj − Σ_k L_jk² D_k,  L_ij = (a_ij − Σ_k L_ik L_jk D_k) / D_j
+    i0 = 1.0 / a00
+    L10 = a10 * i0
+    L20 = a20 * i0
+    D1 = a11 - L10 * a10
+    i1 = 1.0 / D1
+    e21 = a21 - L20 * a10            # = L21 D1
+    L21 = e21 * i1
+    i2 = 1.0 / (a22 - L20 * a20 - L21 * e21)
+    # L y = b,  then  D Lᵀ x = y
+    y1 = b[1] - L10 * b[0]
+    y2 = b[2] - L20 * b[0] - L21 * y1
+    x2 = y2 * i2
+    x1 = y1 * i1 - L21 * x2
+    x0 = b[0] * i0 - L10 * x1 - L20 * x2
+    return [x0, x1, x2]
 
 
-def rolling_core(theta, u, fb, p, beta, B):
-    """Rolling accelerations and contact forces from the generalised forces (generic over backends).
+def rolling_core(st, ct, speeds, tau, k, Q=None, need_contact=True):
+    """Rolling accelerations and contact forces (generic over backends: only arithmetic).
 
-    ``theta``: pitch; ``u``: the 9 speeds of plants/derive.py (v_z = φ̇ = 0); ``fb``: the 9
-    generalised forces f + Q_hull + τ (N or N m); ``p``: the 19 parameters; ``beta``: Baumgarte
-    rate (1/s); ``B``: backend with ``sin``/``cos``.  Returns ``(udot, normal, ground, slip)``:
-    udot = the 7 free-speed derivatives (v, v_lat, Ω, θ̇, ω_f, ω_L, ω_R order), normal = (N_L, N_R) N,
-    ground = (λ_xL, λ_xR, λ_y) N (λ_y the total lateral force), slip = (s_xL, s_xR, s_y) m/s.
+    ``st``, ``ct``: sin θ, cos θ; ``speeds``: the 7 speeds of plants/state.py (v, v_lat, Ω, θ̇, ω_f,
+    ω_L, ω_R); ``tau``: applied torques (τ_L, τ_R, τ_f), N m; ``k``: the κ of the model
+    (``PlantModel.kappa``); ``Q``: optional 9 generalised hull forces (N or N m, plants/derive.py
+    speed order).  Returns ``(udot, contact)``: udot = the 7 speed derivatives (state order) and,
+    if ``need_contact``, contact = (N_L, N_R, λ_xL, λ_xR, λ_y, s_xL, s_xR, s_y) in N and m/s
+    (λ_y the total lateral force), else None.
     """
-    r, d = p[_R_IDX], p[_D_IDX]
-    # Contact slip velocities (rows xL, xR, y of wheel_contact_jacobian at φ̇ = ż = 0).
-    s_xL = u[0] - d * u[4] - r * u[5] - r * u[7]
-    s_xR = u[0] + d * u[4] - r * u[5] - r * u[8]
-    s_y = u[1]
-    # Dependent accelerations that make J u̇ = −β J u (the T ν̇ part satisfies J T ν̇ = 0).
-    w_lat = -beta * s_y
-    w_L = beta * s_xL / r
-    w_R = beta * s_xR / r
-    w = (w_lat, w_L, w_R)
-    Md = dyn.dependent_mass_columns(theta, p, B)          # (9×3) row-major
-    # y = f + Q + τ − M w
-    y = [fb[k] - _dot(Md[3 * k:3 * k + 3], w) for k in range(9)]
-    # g = Tᵀ y
-    g = [y[0] + (y[7] + y[8]) / r, y[4] + d * (y[8] - y[7]) / r, y[5] - y[7] - y[8], y[6]]
-    # (Tᵀ M T) ν̇ = g
-    nd = solve_spd4(dyn.rolling_mass_matrix(theta, p, B), g)
-    # u̇ = T ν̇ + w
-    udot = [nd[0], w_lat, nd[1], nd[2], nd[3],
-            nd[0] / r - d * nd[1] / r - nd[2] + w_L,
-            nd[0] / r + d * nd[1] / r - nd[2] + w_R]
-    # ρ_k = (M T ν̇)_k + (M w)_k − fb_k = (M T ν̇)_k − y_k on the rows v_lat, v_z, φ̇, ω_L, ω_R.
-    MTr = dyn.rolling_reaction_matrix(theta, p, B)          # (5×4) row-major
-    rho = [_dot(MTr[4 * j:4 * j + 4], nd) - y[k] for j, k in enumerate(dyn.REACTION_ROWS)]
-    rho_lat, rho_z, rho_phi, rho_L, rho_R = rho
-    lam_xL = -rho_L / r
-    lam_xR = -rho_R / r
-    lam_y = rho_lat
-    n_sum = rho_z
-    n_dif = (rho_phi - r * lam_y) / d
-    normal = (0.5 * (n_sum + n_dif), 0.5 * (n_sum - n_dif))
-    return udot, normal, (lam_xL, lam_xR, lam_y), (s_xL, s_xR, s_y)
+    terms = dyn.rolling_terms(st, ct, *speeds, *tau, k)
+    g = terms[:3]
+    if Q is not None:
+        hq = dyn.rolling_hull_terms(st, ct, *Q, k)
+        g = [a + b for a, b in zip(g, hq)]
+    # (v̇, Ω̇, θ̈) from the 3×3 Schur complement; then ω̇_f and the dependent accelerations.
+    nd = solve_spd3(terms[3:], g)
+    dep = dyn.rolling_dependent(st, ct, *speeds, *tau, *nd, k)
+    wf = dep[3] if Q is None else dep[3] + hq[3]
+    udot = [nd[0], dep[0], nd[1], nd[2], wf, dep[1], dep[2]]
+    if not need_contact:
+        return udot, None
+    c = dyn.rolling_contact(st, ct, *speeds, *tau, *nd, wf, k)
+    if Q is not None:
+        c = [a + b for a, b in zip(c, dyn.rolling_hull_contact(*Q, k))] + c[5:]
+    n_sum, n_dif = c[0], c[1]
+    return udot, (0.5 * (n_sum + n_dif), 0.5 * (n_sum - n_dif), *c[2:])
 
 
 def rolling_rows(stick, hold: Hold | None = None) -> np.ndarray:
@@ -594,56 +678,130 @@ def rolling_rows(stick, hold: Hold | None = None) -> np.ndarray:
     return stick[:, 0] & stick[:, 1]
 
 
+class _MotorLimits:
+    """Torque commands clipped once per step, in the transposed layout of the fast path.
+
+    Rows are (flywheel, left, right), the order of the motor speeds in the state (rows 10:13), so
+    the speeds are a view, not a copy.  :func:`motor_torque` is the same law in input order.
+    """
+
+    def __init__(self, tau_cmd, model: PlantModel):
+        tmax, self.smax, self.inv_band = model.motor_t
+        c = np.asarray(tau_cmd, dtype=float).T
+        self.cmd = np.minimum(np.maximum(c[_TAU_FLR], -tmax), tmax)
+
+    def applied(self, xt):
+        """Applied torques (τ_L, τ_R, τ_f) at the speeds of xt: braking always gets the full torque."""
+        w = xt[S.FW_SPEED:S.WR_SPEED + 1]
+        cmd = self.cmd
+        # avail = clip((ω_max − |ω|) / (taper ω_max), 0, 1): the driving torque tapers to 0 at ω_max.
+        avail = (self.smax - np.abs(w)) * self.inv_band
+        if avail.min() < 1.0:      # some motor inside its taper band (else τ = cmd exactly)
+            np.clip(avail, 0.0, 1.0, out=avail)
+            cmd = np.where(cmd * w > 0, cmd * avail, cmd)
+        return cmd[1], cmd[2], cmd[0]
+
+
+def _rolling_eval(xt, motors: _MotorLimits, model: PlantModel, need_aux: bool):
+    """ẋ (13, n) of the transposed state xt (13, n), and the Aux parts as rows if ``need_aux``."""
+    n = xt.shape[1]
+    th = xt[S.THETA]
+    st, ct = np.sin(th), np.cos(th)
+    tau = motors.applied(xt)
+    speeds = (xt[S.V], xt[S.VLAT], xt[S.YAW_RATE], xt[S.THETA_DOT], xt[S.FW_SPEED], xt[S.WL_SPEED], xt[S.WR_SPEED])
+    Q = None
+    hullN = None
+    if model.contact.hull:
+        lo, hi = model.hull_free
+        near = (th <= lo) | (th >= hi)
+        if near.all():
+            Qn, Nn = _hull_forces(th, _u9(xt.T), model.p, model.corners, model.mu, model.contact)
+            if np.any(Nn):
+                Q, hullN = tuple(np.ascontiguousarray(Qn.T)), Nn
+        elif near.any():
+            # Hull forces only for the trials whose pitch allows a corner on the floor.
+            idx = np.flatnonzero(near)
+            Qi, Ni = _hull_forces(th[idx], _u9(xt[:, idx].T), model.p[idx], model.corners[idx], model.mu[idx],
+                                  model.contact)
+            if np.any(Ni):
+                Qt = np.zeros((9, n))
+                Qt[:, idx] = Qi.T
+                Q = tuple(Qt)
+                hullN = np.zeros(n)
+                hullN[idx] = Ni
+    udot, contact = rolling_core(st, ct, speeds, tau, model.kappa, Q, need_aux)
+    out = np.empty((S.NX, n))
+    psi = xt[S.YAW]
+    cp, sp = np.cos(psi), np.sin(psi)
+    v, vl = speeds[0], speeds[1]
+    # Ẋ = v cψ − v_lat sψ,  Ẏ = v sψ + v_lat cψ; the angles' rates are speeds of the state.
+    out[S.X] = v * cp - vl * sp
+    out[S.Y] = v * sp + vl * cp
+    out[S.YAW:S.THETA + 1] = xt[S.YAW_RATE:S.THETA_DOT + 1]
+    out[S.WL_ANG:S.WR_ANG + 1] = xt[S.WL_SPEED:S.WR_SPEED + 1]
+    for i, e in enumerate(udot):
+        out[S.V + i] = e
+    if not need_aux:
+        return out, None
+    return out, (contact, tau, hullN)
+
+
+def _aux_from_rows(parts, n) -> "Aux":
+    """Aux from the fast path's rows; (k, n) blocks transposed as views (same values as rhs_general)."""
+    contact, tau, hullN = parts
+    N_L, N_R, lam_xL, lam_xR, lam_y, s_xL, s_xR, s_y = contact
+    half = 0.5 * lam_y
+    # slip[:, wheel, (lon, lat)]
+    slip = np.array([[s_xL, s_xR], [s_y, s_y]]).transpose(2, 1, 0)
+    return Aux(normal=np.array([N_L, N_R]).T, ground=np.array([lam_xL, lam_xR, half, half]).T, slip=slip,
+               hull_normal=np.zeros(n) if hullN is None else hullN,
+               tau=np.array(np.broadcast_arrays(*tau)).T, hold=np.zeros((n, 0)))
+
+
 def rhs_rolling(x, tau_cmd, model: PlantModel):
     """ẋ (n, 13) and :class:`Aux` with both wheels rolling for every trial (no hold): the fast path.
 
     Same outputs as ``rhs_general(x, tau_cmd, ones((n, 2), bool), model)`` to rounding.
     """
-    n = x.shape[0]
-    xt = np.ascontiguousarray(x.T)        # (13, n): one contiguous row per state
-    pt = np.ascontiguousarray(model.p.T)  # (19, n)
-    theta = xt[S.THETA]
-    u = [xt[S.V], xt[S.VLAT], 0.0, 0.0, xt[S.YAW_RATE], xt[S.THETA_DOT], xt[S.FW_SPEED],
-         xt[S.WL_SPEED], xt[S.WR_SPEED]]
-    fb = list(dyn.forcing(theta, *u, pt, NUMPY))
-    tau = motor_torque(tau_cmd, motor_speeds(x), model.tau_max, model.speed_max, model.speed_taper)
-    hullN = np.zeros(n)
-    if model.contact.hull:
-        Qh, hullN = _hull_forces(theta, _u9(x), model.p, model)
-        if np.any(Qh):
-            Qt = Qh.T
-            fb = [fb[k] + Qt[k] for k in range(9)]
-    # Motor torques are unit generalised forces on ω_f, ω_L, ω_R.
-    fb[6] = fb[6] + tau[:, S.TAU_FW]
-    fb[7] = fb[7] + tau[:, S.TAU_WL]
-    fb[8] = fb[8] + tau[:, S.TAU_WR]
-    udot, normal, ground, slip = rolling_core(theta, u, fb, pt, model.contact.baumgarte, NUMPY)
-    out = np.empty((S.NX, n))
-    psi = xt[S.YAW]
-    v, vl = xt[S.V], xt[S.VLAT]
-    out[S.X] = v * np.cos(psi) - vl * np.sin(psi)
-    out[S.Y] = v * np.sin(psi) + vl * np.cos(psi)
-    out[S.YAW] = xt[S.YAW_RATE]
-    out[S.THETA] = xt[S.THETA_DOT]
-    out[S.WL_ANG] = xt[S.WL_SPEED]
-    out[S.WR_ANG] = xt[S.WR_SPEED]
-    for i, e in enumerate(udot):
-        out[S.V + i] = e
-    lam_xL, lam_xR, lam_y = ground
-    s_xL, s_xR, s_y = slip
-    half = 0.5 * lam_y
-    aux = Aux(normal=np.stack(normal, axis=1),
-              ground=np.stack([lam_xL, lam_xR, half, half], axis=1),
-              slip=np.stack([np.stack([s_xL, s_y], axis=1), np.stack([s_xR, s_y], axis=1)], axis=1),
-              hull_normal=hullN, tau=tau, hold=np.zeros((n, 0)))
-    return out.T, aux
+    xt = np.ascontiguousarray(np.asarray(x, dtype=float).T)
+    out, parts = _rolling_eval(xt, _MotorLimits(tau_cmd, model), model, True)
+    return np.ascontiguousarray(out.T), _aux_from_rows(parts, xt.shape[1])
+
+
+def _rk4_rolling(x, tau_cmd, model: PlantModel, dt):
+    """RK4 step on the fast path in the transposed layout; Aux at the start of the step."""
+    xt = np.ascontiguousarray(np.asarray(x, dtype=float).T)
+    motors = _MotorLimits(tau_cmd, model)
+    k1, parts = _rolling_eval(xt, motors, model, True)
+    h = 0.5 * dt
+    k2, _ = _rolling_eval(xt + h * k1, motors, model, False)
+    k3, _ = _rolling_eval(xt + h * k2, motors, model, False)
+    k4, _ = _rolling_eval(xt + dt * k3, motors, model, False)
+    # x⁺ = x + dt/6 (k1 + 2 k2 + 2 k3 + k4)
+    k2 += k3
+    k2 *= 2.0
+    k2 += k1
+    k2 += k4
+    k2 *= dt / 6.0
+    k2 += xt
+    return np.ascontiguousarray(k2.T), _aux_from_rows(parts, xt.shape[1])
 
 
 def subset_model(model: PlantModel, idx) -> PlantModel:
-    """The trials ``idx`` of a batch model (every per-trial array indexed on its leading axis)."""
-    corners = model.corners[idx] if model.corners.ndim == 3 else model.corners
-    return replace(model, p=model.p[idx], mu=model.mu[idx], tau_max=model.tau_max[idx],
-                   speed_max=model.speed_max[idx], corners=corners)
+    """The trials ``idx`` of a batch model (every per-trial array, κ included, indexed on its trial axis).
+
+    Built without ``__post_init__``: the subset's derived arrays (κ, hull interval, motor limits) are
+    columns of the parent's, so they are not evaluated again (this runs at every evaluation of a
+    batch with mixed contact modes).
+    """
+    sub = object.__new__(PlantModel)
+    for name, value in (("p", model.p[idx]), ("mu", model.mu[idx]), ("tau_max", model.tau_max[idx]),
+                        ("speed_max", model.speed_max[idx]), ("corners", model.corners[idx]),
+                        ("contact", model.contact), ("speed_taper", model.speed_taper),
+                        ("kappa", tuple(c[idx] for c in model.kappa)), ("hull_free", model.hull_free[:, idx]),
+                        ("motor_t", tuple(a[:, idx] for a in model.motor_t))):
+        object.__setattr__(sub, name, value)
+    return sub
 
 
 def _rhs_split(x, tau_cmd, stick, model, fast, mu_override):

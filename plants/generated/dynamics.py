@@ -12,6 +12,7 @@ SPEED_NAMES = ('v', 'v_lat', 'v_z', 'phi_dot', 'yaw_rate', 'theta_dot', 'flywhee
 ROLLING_INDEPENDENT = (0, 4, 5, 6)
 ROLLING_DEPENDENT = (1, 7, 8)
 REACTION_ROWS = (1, 2, 3, 7, 8)
+FAST_SPEEDS = (0, 1, 4, 5, 6, 7, 8)
 
 def mass_matrix(theta, p, B):
     sin, cos = B.sin, B.cos
@@ -310,8 +311,11 @@ def momentum(theta, u1, u2, u3, u4, u5, u6, u7, u8, u9, p, B):
     return [t0 + t1 - t12*t8 + t2*u1 - t3*t7, t13 + t14 + t16 + t18 + t2*u2, t12*t3 - t7*t8, -c_y*t0 - f_y*t1 + t13*t15 + t14*t17 + t3*(I_cx*t4 + I_ft*t4 + c_y*t5 + c_z*t16 + f_y*t6 + f_z*t18 + t19*t4 + t20*t4) + t8*(I_cz*t9 + I_fa*(t9 + u7) + c_x*t16 + c_y*t10 + f_x*t18 + f_y*t11 + t19*t9 + t20*t9)]
 
 
-def rolling_mass_matrix(theta, p, B):
-    sin, cos = B.sin, B.cos
+N_COEFFICIENTS = 65
+
+
+def rolling_coefficients(p, beta):
+    """κ (list of N_COEFFICIENTS): parameter-only coefficients of the rolling_* functions."""
     g = p[0]
     m_c = p[1]
     c_x = p[2]
@@ -331,84 +335,172 @@ def rolling_mass_matrix(theta, p, B):
     m_w = p[16]
     I_wa = p[17]
     I_wt = p[18]
-    t0 = 2*m_w
-    t1 = (2*I_wa)/((r)*(r))
-    t2 = c_y*m_c
-    t3 = f_y*m_f
-    t4 = sin(theta)
-    t5 = (t4)*(t4)
-    t6 = cos(theta)
-    t7 = (t6)*(t6)
-    t8 = t5 + t7
-    t9 = -t8*(t2 + t3)
-    t10 = c_x*t4 - c_z*t6
-    t11 = f_x*t4 - f_z*t6
-    t12 = -m_c*t10 - m_f*t11
-    t13 = 2*I_wt
-    t14 = (d)*(d)
-    t15 = (c_y)*(c_y)
-    t16 = (f_y)*(f_y)
-    t17 = t10*t2 + t11*t3
-    t18 = I_fa*t6
-    return [m_c + m_f + t0 + t1, t9, t12, 0, t9, I_cx*t5 + I_cz*t7 + I_fa*t7 + I_ft*t5 + m_c*(t15*t5 + t15*t7 + (c_x*t6 + c_z*t4)*(c_x*t6 + c_z*t4)) + m_f*(t16*t5 + t16*t7 + (f_x*t6 + f_z*t4)*(f_x*t6 + f_z*t4)) + t0*t14*t8 + t1*t14 + t13*t5 + t13*t7, t17, t18, t12, t17, I_cy + I_ft + m_c*((c_x)*(c_x) + (c_z)*(c_z)) + m_f*((f_x)*(f_x) + (f_z)*(f_z)), 0, 0, t18, 0, I_fa]
+    c0 = c_z*m_c
+    c1 = f_z*m_f
+    c2 = c0 + c1
+    c3 = c_x*m_c
+    c4 = f_x*m_f
+    c5 = c3 + c4
+    c6 = (r)**(-2)
+    c7 = 2*I_wa
+    c8 = c6*c7
+    c9 = beta*c8
+    c10 = 2*m_w
+    c11 = c10 + m_c + m_f
+    c12 = 1/(r)
+    c13 = beta*c12
+    c14 = -I_fa
+    c15 = (c_x)*(c_x)*m_c
+    c16 = 2*c15
+    c17 = (c_z)*(c_z)*m_c
+    c18 = (f_x)*(f_x)*m_f
+    c19 = 2*c18
+    c20 = (f_z)*(f_z)*m_f
+    c21 = beta*c2
+    c22 = c0*c_y + c1*f_y
+    c23 = c0*c_x + c1*f_x
+    c24 = beta*c5
+    c25 = c3*c_y + c4*f_y
+    c26 = c_y*m_c + f_y*m_f
+    c27 = (d)*(d)
+    c28 = c12*d
+    c29 = beta*c28
+    c30 = I_ft + c17 + c20
+    c31 = I_cx + c30
+    c32 = -I_cz - c15 - c18 + c31
+    c33 = c14 + c32
+    c34 = 1/(d)
+    c35 = c23*c34
+    c36 = -c33*c34
+    c37 = c34*c5
+    c38 = c37*r
+    c39 = c2*c34
+    c40 = c39*r
+    c41 = c34*r
+    c42 = beta*c11
+    c43 = I_wa*c6
+    c44 = beta*c43
+    return [c2, c5, -c9, c11, c13*c7, I_wa*c13, c12, -2*I_cx + 2*I_cz - 2*I_ft - c14 + c16 - 2*c17 + c19 - 2*c20, c21, -c22, I_fa, -4*c23, c24, -c25, -c26, 2*c23, -c27*c9, -I_wa*c29, -c28, c33, c2*g, c5*g, -c23, c11 + c8, -c32, 2*I_wt + c10*c27 + c27*c8 + c31 + (c_y)*(c_y)*m_c + (f_y)*(f_y)*m_f, I_cy + c15 + c18 + c30, -beta, c13, -c29, 1/(I_fa), c11*g, 4*c35, c36, c37, -c24*c34, -c25*c34, 2*c38, -c40, -c22*c34, I_fa*c34, 2*c36, -2*c35, -c39, c21*c34, -2*c40, -c38, -c11*c41, c41*c42, c26*c41, c34*(I_cx - I_cy - I_cz - I_fa - c16 - c19 - c7), -I_wa*c34, c35, c26*c34*g, -c44, c44*d, -c43, c43*d, -2*c5, 2*c2, -c42, -d, -r, c41, -c34]
 
 
-def rolling_reaction_matrix(theta, p, B):
-    sin, cos = B.sin, B.cos
-    g = p[0]
-    m_c = p[1]
-    c_x = p[2]
-    c_y = p[3]
-    c_z = p[4]
-    I_cx = p[5]
-    I_cy = p[6]
-    I_cz = p[7]
-    m_f = p[8]
-    f_x = p[9]
-    f_y = p[10]
-    f_z = p[11]
-    I_fa = p[12]
-    I_ft = p[13]
-    r = p[14]
-    d = p[15]
-    m_w = p[16]
-    I_wa = p[17]
-    I_wt = p[18]
-    t0 = cos(theta)
-    t1 = sin(theta)
-    t2 = m_c*(c_x*t0 + c_z*t1)
-    t3 = m_f*(f_x*t0 + f_z*t1)
-    t4 = t2 + t3
-    t5 = t0*t1
-    t6 = I_fa*t1
-    t7 = I_wa/r
-    t8 = d*t7
-    return [0, t4, 0, 0, 0, 0, -t4, 0, 0, -I_cx*t5 + I_cz*t5 - I_ft*t5 + t0*t6 + t2*(c_x*t1 - c_z*t0) + t3*(f_x*t1 - f_z*t0), -c_y*t2 - f_y*t3, t6, t7, -t8, 0, 0, t7, t8, 0, 0]
+def rolling_terms(st, ct, u1, u2, u5, u6, u7, u8, u9, tau_L, tau_R, tau_f, k):
+    k0 = k[0]
+    k1 = k[1]
+    k2 = k[2]
+    k3 = k[3]
+    k4 = k[4]
+    k5 = k[5]
+    k6 = k[6]
+    k7 = k[7]
+    k8 = k[8]
+    k9 = k[9]
+    k10 = k[10]
+    k11 = k[11]
+    k12 = k[12]
+    k13 = k[13]
+    k14 = k[14]
+    k15 = k[15]
+    k16 = k[16]
+    k17 = k[17]
+    k18 = k[18]
+    k19 = k[19]
+    k20 = k[20]
+    k21 = k[21]
+    k22 = k[22]
+    k23 = k[23]
+    k24 = k[24]
+    k25 = k[25]
+    k26 = k[26]
+    t0 = u2*u5
+    t1 = (u5)*(u5)
+    t2 = (u6)*(u6)
+    t3 = ct*k1 + k0*st
+    t4 = u5*u6
+    t5 = k10*st*u7
+    t6 = -tau_R
+    t7 = ct*k0 - k1*st
+    t8 = ct*k15
+    return [k2*u1 + k3*t0 + k4*u6 + k5*(u8 + u9) + k6*(tau_L + tau_R) + t3*(t1 + t2), ct*t4*(ct*k11 + k7*st) - ct*tau_f + k14*t0 + k15*t4 + k16*u5 + k17*(u8 - u9) + k18*(t6 + tau_L) + t2*(ct*k13 + k9*st) - t3*u1*u5 + t5*u6 + u2*(ct*k12 + k8*st), ct*k21 + ct*t1*(k19*st + t8) + k20*st + k22*t1 + t0*t7 - t5*u5 + t6 - tau_L, k23, k14, (ct)*(ct)*k24 + k25 + st*t8, t7, ct*k9 - k13*st, k26]
 
 
-def dependent_mass_columns(theta, p, B):
-    sin, cos = B.sin, B.cos
-    g = p[0]
-    m_c = p[1]
-    c_x = p[2]
-    c_y = p[3]
-    c_z = p[4]
-    I_cx = p[5]
-    I_cy = p[6]
-    I_cz = p[7]
-    m_f = p[8]
-    f_x = p[9]
-    f_y = p[10]
-    f_z = p[11]
-    I_fa = p[12]
-    I_ft = p[13]
-    r = p[14]
-    d = p[15]
-    m_w = p[16]
-    I_wa = p[17]
-    I_wt = p[18]
-    t0 = sin(theta)
-    t1 = cos(theta)
-    return [0, 0, 0, m_c + m_f + 2*m_w, 0, 0, 0, 0, 0, m_c*(c_x*t0 - c_z*t1) + m_f*(f_x*t0 - f_z*t1), 0, 0, m_c*(c_x*t1 + c_z*t0) + m_f*(f_x*t1 + f_z*t0), 0, 0, 0, I_wa, I_wa, 0, 0, 0, 0, I_wa, 0, 0, 0, I_wa]
+def rolling_dependent(st, ct, u1, u2, u5, u6, u7, u8, u9, tau_L, tau_R, tau_f, nd0, nd1, nd2, k):
+    k6 = k[6]
+    k18 = k[18]
+    k27 = k[27]
+    k28 = k[28]
+    k29 = k[29]
+    k30 = k[30]
+    t0 = k18*nd1 + k29*u5
+    return [k27*u2, k27*(u6 + u8) + k28*u1 + k6*nd0 - nd2 + t0, k27*(u6 + u9) + k28*u1 + k6*nd0 - nd2 - t0, -ct*nd1 + k30*tau_f + st*u5*u6]
+
+
+def rolling_contact(st, ct, u1, u2, u5, u6, u7, u8, u9, tau_L, tau_R, tau_f, nd0, nd1, nd2, nd3, k):
+    k0 = k[0]
+    k1 = k[1]
+    k3 = k[3]
+    k5 = k[5]
+    k6 = k[6]
+    k14 = k[14]
+    k31 = k[31]
+    k32 = k[32]
+    k33 = k[33]
+    k34 = k[34]
+    k35 = k[35]
+    k36 = k[36]
+    k37 = k[37]
+    k38 = k[38]
+    k39 = k[39]
+    k40 = k[40]
+    k41 = k[41]
+    k42 = k[42]
+    k43 = k[43]
+    k44 = k[44]
+    k45 = k[45]
+    k46 = k[46]
+    k47 = k[47]
+    k48 = k[48]
+    k49 = k[49]
+    k50 = k[50]
+    k51 = k[51]
+    k52 = k[52]
+    k53 = k[53]
+    k54 = k[54]
+    k55 = k[55]
+    k56 = k[56]
+    k57 = k[57]
+    k58 = k[58]
+    k59 = k[59]
+    k60 = k[60]
+    k61 = k[61]
+    k62 = k[62]
+    t0 = ct*k1 + k0*st
+    t1 = (u6)*(u6)
+    t2 = u1*u5
+    t3 = u5*u6
+    t4 = (u5)*(u5)
+    t5 = ct*st
+    t6 = (ct)*(ct)
+    t7 = u6 + u8
+    t8 = k55*u5
+    t9 = k57*nd1
+    t10 = k54*u1 + k56*nd0
+    t11 = u6 + u9
+    t12 = k61*u5
+    return [k31 - nd2*t0 - t1*(ct*k0 - k1*st), ct*k40*u6*u7 + k40*nd3*st + k47*t2 + k48*u2 + k49*t4 + k50*t3 + k51*u5*(u8 + u9) + k52*nd1 + k53 + nd1*(ct*k46 + k33*t5 + k38*st + k42*t6) + nd2*(ct*k36 + k39*st) + t2*(ct*k43 + k34*st) + t3*(ct*k45 + k32*t5 + k37*st + k41*t6) + u2*(ct*k44 + k35*st) - (-t1 + t4)*(ct*k39 - k36*st), k5*t7 + k6*tau_L + t10 + t8 + t9, k5*t11 + k6*tau_R + t10 - t8 - t9, k14*t4 + k3*t2 + k60*u2 + nd1*t0 + t3*(ct*k59 + k58*st), k62*t7 + t12 + u1, k62*t11 - t12 + u1, u2]
+
+
+def rolling_hull_terms(st, ct, Q0, Q1, Q2, Q3, Q4, Q5, Q6, Q7, Q8, k):
+    k6 = k[6]
+    k18 = k[18]
+    k30 = k[30]
+    t0 = Q7 + Q8
+    return [Q0 + k6*t0, Q4 - Q6*ct + k18*(Q7 - Q8), Q5 - t0, Q6*k30]
+
+
+def rolling_hull_contact(Q0, Q1, Q2, Q3, Q4, Q5, Q6, Q7, Q8, k):
+    k6 = k[6]
+    k63 = k[63]
+    k64 = k[64]
+    return [-Q2, Q1*k63 + Q3*k64, Q7*k6, Q8*k6, -Q1]
 
 
