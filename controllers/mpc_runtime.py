@@ -18,8 +18,11 @@ __all__ = ["mpc_factory"]
 def mpc_factory(vehicle, balance_design=None, settings: MpcSettings | None = None):
     v = load_vehicle(vehicle)
     if settings is None:
-        state_max = getattr(getattr(balance_design, "settings", None), "state_max", None)
-        settings = MpcSettings(bryson_state_max=tuple(state_max) if state_max is not None else None)
+        # the balance design's Bryson weights (controllers/design.py), so MPC = LQR when unconstrained
+        sm = None if balance_design is None else balance_design.state_max
+        im = None if balance_design is None else balance_design.input_max
+        settings = MpcSettings(bryson_state_max=None if sm is None else tuple(float(x) for x in sm),
+                               bryson_input_max=None if im is None else tuple(float(x) for x in im))
 
     def make(yaw_rate: float, flywheel_speed: float) -> LinearMpc:
         lm = linearise(v, operating_point(v, float(yaw_rate), float(flywheel_speed)))

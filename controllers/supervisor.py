@@ -166,7 +166,8 @@ class Supervisor:
         if np.any(changed & (new == Mode.TILT_UP)):
             fresh = changed & (new == Mode.TILT_UP)
             self.law.state = self.law.state._replace(yaw_integral=np.where(fresh, 0.0, self.law.state.yaw_integral),
-                                                     pitch_integral=np.where(fresh, 0.0, self.law.state.pitch_integral))
+                                                     pitch_integral=np.where(fresh, 0.0, self.law.state.pitch_integral),
+                                                     yaw_rate_ref=np.where(fresh, est.yaw_rate, self.law.state.yaw_rate_ref))
         if np.any(handover):
             self.s_hat = np.where(handover, 0.0, self.s_hat)
             xb[:, 0] = self.s_hat

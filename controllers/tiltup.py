@@ -7,16 +7,22 @@ Pitch model used for shaping (physics notes; eq. 22 plus the O-holding moment r 
 
     J θ̈ = sinθ (m g h − H Ω + c Ω² cosθ),     H = I'₁ ω_f,   c = ΔI + r m h,   J = I₂ + I'₀
 
-Ω is the *actuator* of the pitch: the law asks for the pitch acceleration of a critically damped
-approach to a target angle θ_t near the upright (much as energy control swings up a pendulum, it
-arrives slowly instead of swinging through the upright at several rad/s):
+Ω is the *actuator* of the pitch: the law asks for the pitch acceleration of a rate-limited,
+critically damped approach to a target angle θ_t near the upright (much as energy control swings up
+a pendulum, it arrives slowly instead of swinging through the upright at several rad/s):
 
-    a = −k_p e − k_d θ̇ − k_i ∫e dt,   e = θ − θ_t,   (k_d, k_p, k_i) = (3ω_n, 3ω_n², ω_n³)
+    e = θ − θ_t,   θ̇_ref = −θ̇_max tanh(ω_n e / θ̇_max),   a = −k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref) dt
 
-(a triple pole at −ω_n; the integral removes the droop left by a model error in m g h, e.g. a
-heavier body or the drift-damping torque, which otherwise stalls the approach tens of degrees
-short of the upright; it is clamped, and frozen while Ω_c is at a limit, against wind-up)
-and solves the pitch model for the yaw rate that gives it (the smaller root, so Ω stays on the
+with k_v = 3ω_n, k_i = ω_n², so that near the target (θ̇_ref = −ω_n e) the loop is
+s³ + 3ω_n s² + 4ω_n² s + ω_n³ (poles −0.32ω_n and −1.34ω_n ± 1.16jω_n).  The rise rate is capped because a rising flywheel takes yaw momentum,
+d/dt(H cosθ) = −H sinθ θ̇, which the wheels must supply: θ̇_max = f · M_z,max / H with
+M_z,max = 2 τ_w,max d / r the largest yaw moment of the wheel motors and f a budget fraction
+(the rest is left for the yaw servo).  The integral of the rate error removes the droop left by a
+model error in m g h (a heavier body, the drift-damping torque), which otherwise stalls the approach
+tens of degrees short of the upright; it stays near zero while the rise tracks θ̇_ref (so it does not
+wind up over the long initial error), integrates only while Ω_c is inside its limits, and is clamped.  The yaw-rate command is slew-limited, |dΩ_c/dt| ≤ α.
+
+The law solves the pitch model for the yaw rate that gives it (the smaller root, so Ω stays on the
 lifting branch H Ω > m g h):
 
     c cosθ Ω² − H Ω + (m g h − J a / sinθ) = 0
@@ -68,8 +74,10 @@ def _finite_positive(name, value, *, allow_zero=False):
 class TiltupSettings:
     """Tuning of the tilt-up law (SI units)."""
     target_angle: float = math.radians(5.0)     #: rad, θ_t the approach aims at (inside the handover set)
-    natural_frequency: float = 2.5              #: rad/s, ω_n of the shaped pitch approach (triple pole)
-    pitch_integral_limit: float = 0.5           #: rad s, anti-windup bound of ∫(θ − θ_t) dt
+    natural_frequency: float = 2.0              #: rad/s, ω_n of the shaped pitch approach (triple pole)
+    rise_budget: float = 0.4                    #: f: fraction of the wheels' yaw moment the rise may take
+    pitch_integral_limit: float = 1.5           #: rad, anti-windup bound of ∫(θ̇ − θ̇_ref) dt
+    yaw_slew: float = 20.0                      #: rad/s², α: slew limit of the yaw-rate command
     sin_floor_angle: float = math.radians(3.0)  #: rad, |sinθ| floor where the gyroscopic lift vanishes
     yaw_bandwidth: float = 20.0                 #: rad/s, k_Ω of the yaw-rate servo
     yaw_integral_limit: float = 0.5             #: rad, anti-windup bound of ∫e dt
@@ -78,7 +86,8 @@ class TiltupSettings:
     flywheel_gain: float = 0.05                 #: N m per rad/s, flywheel speed servo
 
     def __post_init__(self):
-        for name in ("target_angle", "natural_frequency", "pitch_integral_limit", "sin_floor_angle", "yaw_bandwidth",
+        for name in ("target_angle", "natural_frequency", "rise_budget", "pitch_integral_limit", "yaw_slew",
+                     "sin_floor_angle", "yaw_bandwidth",
                      "yaw_integral_limit", "flywheel_gain"):
             _finite_positive(name, getattr(self, name))
         _finite_positive("drift_gain", self.drift_gain, allow_zero=True)
@@ -98,10 +107,12 @@ class TiltupParams:
     J_yaw_lying: float          #: kg m², yaw inertia about the vertical through O when lying
     J_yaw_upright: float        #: kg m², yaw inertia about the vertical through O when upright
     r_over_2d: float            #: 1, wheel radius / track width (τ_d = r M_z / 2d)
-    kp: float                   #: 1/s², 3ω_n²
-    kd: float                   #: 1/s, 3ω_n
-    ki: float                   #: 1/s³, ω_n³
-    pitch_integral_limit: float  #: rad s
+    k_e: float                  #: 1/s, ω_n (θ̇_ref slope)
+    kd: float                   #: 1/s, k_v = 3ω_n
+    ki: float                   #: 1/s², ω_n²
+    rise_rate_max: float        #: rad/s, θ̇_max
+    pitch_integral_limit: float  #: rad
+    yaw_slew: float             #: rad/s²
     target_angle: float         #: rad
     sin_floor: float            #: 1
     yaw_rate_max: float         #: rad/s, Ω_max
@@ -126,10 +137,13 @@ def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> Tiltu
     # upper limit and the supervisor reports that it never arrives.
     hi = win.hi if math.isfinite(win.hi) else win.limits.get("friction", 0.0)
     w = settings.natural_frequency
-    kp, kd, ki = 3 * w * w, 3 * w, w ** 3
+    # θ̇_max = f M_z,max / H,  M_z,max = 2 τ_w,max d / r
+    mz_max = 2 * v.motors.wheel.torque_limit * ci.d / ci.r
+    rise = settings.rise_budget * mz_max / (ci.I1p * v.flywheel.nominal_speed)
     return TiltupParams(J=ci.J, mgh=ci.mh * ci.g, c=ci.dI + ci.r * ci.mh, I_fly=ci.I1p,
                         J_yaw_lying=ci.J_yaw_lying, J_yaw_upright=J_up, r_over_2d=ci.r / (2 * ci.d),
-                        kp=kp, kd=kd, ki=ki, pitch_integral_limit=settings.pitch_integral_limit, target_angle=settings.target_angle,
+                        k_e=w, kd=3 * w, ki=w ** 2, rise_rate_max=rise, pitch_integral_limit=settings.pitch_integral_limit,
+                        yaw_slew=settings.yaw_slew, target_angle=settings.target_angle,
                         sin_floor=math.sin(settings.sin_floor_angle),
                         yaw_rate_max=settings.yaw_rate_margin * hi, k_yaw=settings.yaw_bandwidth,
                         k_yaw_i=settings.yaw_bandwidth ** 2 / 4, yaw_integral_limit=settings.yaw_integral_limit,
@@ -146,7 +160,8 @@ def flywheel_servo(flywheel_speed, p: TiltupParams) -> np.ndarray:
 
 class TiltupState(NamedTuple):
     yaw_integral: np.ndarray    #: (n,) rad, ∫(Ω_c − Ω) dt
-    pitch_integral: np.ndarray  #: (n,) rad s, ∫(θ − θ_t) dt
+    pitch_integral: np.ndarray  #: (n,) rad, ∫(θ̇ − θ̇_ref) dt
+    yaw_rate_ref: np.ndarray    #: (n,) rad/s, the slew-limited Ω_c of the previous step
 
 
 class TiltupOutput(NamedTuple):
@@ -160,12 +175,17 @@ def pitch_error(theta, p: TiltupParams) -> np.ndarray:
     return theta - np.where(theta >= 0, 1.0, -1.0) * p.target_angle
 
 
+def rate_reference(theta, p: TiltupParams) -> np.ndarray:
+    """θ̇_ref = −θ̇_max tanh(ω_n e / θ̇_max) (rad/s)."""
+    return -p.rise_rate_max * np.tanh(p.k_e * pitch_error(theta, p) / p.rise_rate_max)
+
+
 def yaw_rate_command(theta, theta_dot, pitch_integral, flywheel_speed, p: TiltupParams) -> np.ndarray:
     """Ω_c (n,) that gives the shaped pitch acceleration (module docstring), unclamped."""
     H = p.I_fly * flywheel_speed
     side = np.where(theta >= 0, 1.0, -1.0)
-    # a = −k_p e − k_d θ̇ − k_i ∫e
-    a = -p.kp * pitch_error(theta, p) - p.kd * theta_dot - p.ki * pitch_integral
+    # a = −k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref)
+    a = -p.kd * (theta_dot - rate_reference(theta, p)) - p.ki * pitch_integral
     sn = side * np.maximum(np.abs(np.sin(theta)), p.sin_floor)
     # c cosθ Ω² − H Ω + M = 0,  M = m g h − J a / sinθ
     M = p.mgh - p.J * a / sn
@@ -183,10 +203,12 @@ def yaw_rate_command(theta, theta_dot, pitch_integral, flywheel_speed, p: Tiltup
 def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed, p: TiltupParams):
     """Pure step of the law: ``(state, TiltupOutput)`` from the estimated state (each (n,), SI)."""
     om_raw = yaw_rate_command(theta, theta_dot, state.pitch_integral, flywheel_speed, p)
-    om_c = np.clip(om_raw, 0.0, p.yaw_rate_max)
-    # ∫(θ − θ_t) ← clip(∫ + e Δt, ±limit), frozen while Ω_c is at a limit (conditional integration)
-    free = om_raw == om_c
-    pint = np.clip(state.pitch_integral + np.where(free, pitch_error(theta, p) * p.dt, 0.0),
+    om_sat = np.clip(om_raw, 0.0, p.yaw_rate_max)
+    # Ω_c = Ω_c,prev + clip(Ω* − Ω_c,prev, ±α Δt)
+    om_c = state.yaw_rate_ref + np.clip(om_sat - state.yaw_rate_ref, -p.yaw_slew * p.dt, p.yaw_slew * p.dt)
+    # ∫(θ̇ − θ̇_ref) ← clip(∫ + (θ̇ − θ̇_ref) Δt, ±limit), only while Ω_c is not limited
+    free = (om_raw == om_c) | ((np.abs(om_raw - om_c) < p.yaw_slew * p.dt) & (om_raw == om_sat))
+    pint = np.clip(state.pitch_integral + np.where(free, (theta_dot - rate_reference(theta, p)) * p.dt, 0.0),
                    -p.pitch_integral_limit, p.pitch_integral_limit)
     e = om_c - yaw_rate
     # ∫e ← clip(∫e + e Δt, ±limit)   (anti-windup)
@@ -204,7 +226,7 @@ def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, f
     tf = p.flywheel_gain * (p.flywheel_speed - flywheel_speed)
     raw = np.stack([tc - td, tc + td, tf], axis=1)
     cmd = np.clip(raw, -p.torque_limit, p.torque_limit)
-    return TiltupState(integ, pint), TiltupOutput(cmd, raw, om_c)
+    return TiltupState(integ, pint, om_c), TiltupOutput(cmd, raw, om_c)
 
 
 class TiltupLaw:
@@ -215,7 +237,7 @@ class TiltupLaw:
         self.state: TiltupState | None = None
 
     def reset(self, n: int) -> None:
-        self.state = TiltupState(np.zeros(n), np.zeros(n))
+        self.state = TiltupState(np.zeros(n), np.zeros(n), np.zeros(n))
 
     def step(self, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed) -> TiltupOutput:
         if self.state is None:

@@ -42,7 +42,8 @@ def test_yaw_rate_command_inverts_the_pitch_model():
     H = p.I_fly * wf
     thdd = np.sin(th) * (p.mgh - H * om + p.c * om ** 2 * np.cos(th)) / p.J
     e = th - np.sign(th) * p.target_angle
-    want = -p.kp * e - p.kd * thd - p.ki * pint
+    from controllers.tiltup import rate_reference
+    want = -p.kd * (thd - rate_reference(th, p)) - p.ki * pint
     np.testing.assert_allclose(thdd, want, rtol=1e-9, atol=1e-9)
     # on the lifting branch H Ω > m g h (the smaller root)
     assert np.all(H * om > p.mgh)
@@ -54,7 +55,7 @@ def test_tiltup_pure_step_equals_wrapper_and_respects_limits():
     n = 7
     law = TiltupLaw(p)
     law.reset(n)
-    st = TiltupState(np.zeros(n), np.zeros(n))
+    st = TiltupState(np.zeros(n), np.zeros(n), np.zeros(n))
     for _ in range(50):
         args = (rng.uniform(-1.6, 1.6, n), rng.normal(0, 2, n), rng.uniform(0, 8, n), rng.normal(0, 0.5, n),
                 rng.uniform(500, 1200, n))
