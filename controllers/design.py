@@ -34,7 +34,7 @@ Design file (TOML, SI units; every key optional, defaults below)::
     [hold]                       # saturated hold / catch on the nonlinear plant (cmd_design)
     angle_deg = 10.0             # initial tilt, deg
     duration = 4.0               # s
-    yaw_rates = [2.0, 4.0, 6.0]  # rad/s, initial yaw rates of the catch cases
+    yaw_rates = [0.0, 2.0, 4.0, 6.0]  # rad/s, initial yaw rates (0: nominal LQR, else scheduled catch)
     pitch_rates = [-1.0, 0.0, 1.0]   # rad/s, initial θ̇ of the catch cases
     brake_rate = 2.0             # rad/s², Ω_ref ramps to zero at this rate
     settle_deg = 1.0             # deg, |θ| bound over the last 0.5 s for "held"
@@ -54,7 +54,7 @@ import hashlib
 import json
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, NamedTuple
 
@@ -142,12 +142,12 @@ class DesignSettings:
     validity_horizon: float = 1.0                   #: s
     hold_angle_deg: float = 10.0                    #: deg, initial tilt of the hold / catch checks
     hold_duration: float = 4.0                      #: s
-    hold_yaw_rates: tuple = (2.0, 4.0, 6.0)         #: rad/s, initial yaw rates of the catch cases
+    hold_yaw_rates: tuple = (0.0, 2.0, 4.0, 6.0)    #: rad/s, initial yaw rates (0: nominal LQR; else the catch cases)
     hold_pitch_rates: tuple = (-1.0, 0.0, 1.0)      #: rad/s, initial θ̇ of the catch cases
     hold_brake_rate: float = 2.0                    #: rad/s², |Ω_ref| decreases at this rate
     hold_settle_deg: float = 1.0                    #: deg, |θ| over the last 0.5 s for "held"
     mpc: tuple = ()                                 #: the [mpc] table, frozen (see :attr:`mpc_table`)
-    source: str = "<defaults>"                      #: file the settings came from (for messages)
+    source: str = field(default="<defaults>", compare=False)   #: file the settings came from (messages only)
 
     def __post_init__(self):
         src = self.source
@@ -531,10 +531,11 @@ class HoldCheck(NamedTuple):
 
 
 def hold_cases(settings: DesignSettings) -> list[tuple[float, float, float]]:
-    """(θ₀ rad, θ̇₀ rad/s, Ω₀ rad/s): ±θ_h at rest with no yaw (nominal LQR), then θ_h with every
-    (θ̇₀, Ω₀) of hold.pitch_rates × hold.yaw_rates (the states the scheduled handover has to catch)."""
+    """(θ₀ rad, θ̇₀ rad/s, Ω₀ rad/s): −θ_h at rest with no yaw, then θ_h with every (θ̇₀, Ω₀) of
+    hold.pitch_rates × hold.yaw_rates (Ω₀ = 0: the nominal LQR; the others are the states the scheduled
+    handover has to catch)."""
     th = math.radians(settings.hold_angle_deg)
-    cases = [(th, 0.0, 0.0), (-th, 0.0, 0.0)]
+    cases = [(-th, 0.0, 0.0)]
     cases += [(th, float(thd), float(om)) for om in settings.hold_yaw_rates for thd in settings.hold_pitch_rates]
     return cases
 

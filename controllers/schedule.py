@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -46,7 +47,8 @@ from plants.linearise import (BalanceDynamics, balance_dynamics, delayed_state_n
 from plants.state import INPUT_NAMES
 from .lqr import DesignError, LqrResult, bryson_weights, lqr_design
 
-__all__ = ["GainSchedule", "design_schedule", "bilinear_weights", "schedule_stability"]
+__all__ = ["GainSchedule", "design_schedule", "bilinear_weights", "schedule_stability", "base_controllability",
+           "MidpointCheck", "midpoint_check"]
 
 
 def _grid(values, name: str) -> np.ndarray:
@@ -248,6 +250,86 @@ def schedule_stability(schedule: GainSchedule, vehicle, yaw_rates, flywheel_spee
         ev = np.linalg.eigvals(np.asarray(sys.A) - np.asarray(sys.B) @ K[k])
         out[k] = np.max(np.abs(ev)) if discrete else np.max(ev.real)
     return out
+
+
+def base_controllability(A, B) -> float:
+    """Signed measure c of how far the base speed is from uncontrollable at λ = 0 (continuous A, B).
+
+    With the pitch settled (θ̈ = 0, θ̇ = 0) a common-mode wheel torque τ (τ_L = τ_R = τ) accelerates the
+    base by v̇ = (B_v − A_vθ A_θθ⁻¹ B_θ) τ: the direct push of the wheels less the push of the lean it
+    causes.  c is the determinant of the (θ̇, θ̈, v̇) rows against the (θ, θ̇, τ) columns,
+
+        c = det [[A_θ̇θ, A_θ̇θ̇, B_θ̇ e], [A_θ̈θ, A_θ̈θ̇, B_θ̈ e], [A_v̇θ, A_v̇θ̇, B_v̇ e]],   e = (1, 1, 0),
+
+    which for these plants is −(A_θ̈θ B_v̇ − A_v̇θ B_θ̈).  Where c = 0 the PBH rank of (A, B) at λ = 0
+    drops: the base speed cannot be changed by any input, so no linear controller (scheduled or not)
+    makes s and v asymptotically stable there.  On the reference vehicle this happens on a curve in
+    (Ω, ω_f) where the gyroscopic pitch stiffness has grown to A_v̇θ B_θ̈ / B_v̇ (Ω ≈ 2.64 rad/s at the
+    nominal flywheel speed); the LQR gains on s and v change sign across it.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    e = np.array([1.0, 1.0, 0.0])
+    rows = (1, 3, 2)                # θ̇ = d/dt θ, θ̈ = d/dt θ̇, v̇ (balance-state indices θ=1, v=2, θ̇=3)
+    M = np.array([[A[r, 1], A[r, 3], B[r] @ e] for r in rows])
+    return float(np.linalg.det(M))
+
+
+class MidpointCheck(NamedTuple):
+    """Interpolated schedule closed on the exact linearisation at off-grid points."""
+    yaw_rate: np.ndarray         #: (m,) rad/s, query points (edge midpoints and cell centres)
+    flywheel_speed: np.ndarray   #: (m,) rad/s
+    growth: np.ndarray           #: (m,) rad/s, slowest closed-loop mode: ln(max|z|)/T (or max Re s); stable < 0
+    crossed: np.ndarray          #: (m,) bool, the interpolating nodes straddle base_controllability = 0
+    node_growth: np.ndarray      #: (n_a, n_b) rad/s, same at the nodes (the node designs themselves)
+
+    @property
+    def stable(self) -> np.ndarray:
+        return self.growth < 0
+
+    @property
+    def unexplained(self) -> np.ndarray:
+        """Unstable points whose cell is not crossed by the uncontrollable curve (should be none)."""
+        return ~self.stable & ~self.crossed
+
+
+def midpoint_check(schedule: GainSchedule, vehicle, *, dynamics: BalanceDynamics | None = None) -> MidpointCheck:
+    """The schedule's interpolated gain on the linearisation at every edge midpoint and cell centre.
+
+    For each point the nodes that interpolate it are recorded, and whether ``base_controllability``
+    changes sign among them (the cell is crossed by the curve where the base is uncontrollable).
+    """
+    dyn = dynamics if dynamics is not None else balance_dynamics(vehicle)
+    v = dyn.vehicle
+    a, b = schedule.yaw_rate, schedule.flywheel_speed
+    na, nb = a.size, b.size
+    c = np.empty((na, nb))
+    for i in range(na):
+        for j in range(nb):
+            lin = linearise(v, operating_point(v, float(a[i]), float(b[j]), dynamics=dyn), discrete=False,
+                            dynamics=dyn)
+            c[i, j] = base_controllability(lin.continuous.A, lin.continuous.B)
+    # Query points on the refined grid (index 2i = node i, 2i+1 = midpoint between i and i+1), nodes excluded.
+    pts, cells = [], []
+    for I in range(2 * na - 1):
+        for J in range(2 * nb - 1):
+            if I % 2 == 0 and J % 2 == 0:
+                continue
+            ii = (I // 2, (I + 1) // 2)
+            jj = (J // 2, (J + 1) // 2)
+            pts.append((0.5 * (a[ii[0]] + a[ii[1]]), 0.5 * (b[jj[0]] + b[jj[1]])))
+            cells.append([c[p, q] for p in ii for q in jj])
+    pts = np.array(pts).reshape(-1, 2)
+    crossed = np.array([min(cc) < 0 < max(cc) for cc in cells], dtype=bool)
+    dt = schedule.dt
+
+    def growth(rho):
+        return np.log(rho) / dt if dt > 0 else rho
+
+    g = growth(schedule_stability(schedule, v, pts[:, 0], pts[:, 1], dynamics=dyn)) if len(pts) else np.zeros(0)
+    node_p = schedule.poles
+    node_g = (np.log(np.max(np.abs(node_p), axis=-1)) / dt) if dt > 0 else np.max(node_p.real, axis=-1)
+    return MidpointCheck(pts[:, 0], pts[:, 1], g, crossed, node_g)
 
 
 # Units of the design state (for reports): balance units, then N m per delayed input.
