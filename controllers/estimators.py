@@ -19,23 +19,35 @@ the accelerometer reads f = (−g sinθ, 0, g cosθ), θ_acc = atan2(−f_x, f_z
    and the acceleration of O.  With compensation on, the front end estimates
    ω̇_b by differencing the bias-corrected gyro (first-order low-pass), subtracts
    a_rot, and optionally subtracts the encoder-derived forward acceleration of O,
-   a_O ≈ v̇ (cosθ, 0, sinθ) with v = r(θ̇ + (ω_L + ω_R)/2) (rolling without slip).
-   It then rejects the sample when | |f_c| − g | > threshold, or when the
-   accelerometer clipped.  Note: for a horizontal a_O, |f| − g ≈ |a_O|²/2g is
-   second order, so the magnitude test cannot see the accelerations of balancing.
+   a_O ≈ v̇ (cosθ, 0, sinθ) with v = r(θ̇ + (ω_L + ω_R)/2) (rolling without slip;
+   off by default: during the multibody tilt-up the wheels slip and this makes the
+   tilt worse).  It rejects the sample when | |f_c| − g | > threshold, when the
+   accelerometer clipped, or (compensating) when the gyro clipped.  For a
+   horizontal a_O, |f| − g ≈ |a_O|²/2g is second order, so the magnitude test
+   cannot see the accelerations of balancing or of O sliding.
+
+   Rest detector: "quiet" when |ω|, | |f_c| − g |, and the deviations of ω and f
+   from their slow means are all small; "still" after ``still_steps`` quiet steps in
+   a row.  Still, the accelerometer sees gravity alone and is trusted to its
+   sensor noise: this is where the gyro bias is calibrated (start-up lying still).
 
 2. Tilt filters.  (a) Complementary filter (:func:`cf_step`), second order with
    a bias integrator (Mahony-style PI on the accelerometer tilt error):
 
        θ⁻ = θ + Δt (ω_y − b),  e = θ_acc − θ⁻,  θ = θ⁻ + k_θ e,  b = b − k_b e
 
-   k_θ = 2ζω_c Δt, k_b = ω_c² Δt, so θ(s) = [(2ζω_c s + ω_c²) θ_acc + s² θ_gyro]/(s² + 2ζω_c s + ω_c²).
+   k_θ = 2ζω_c Δt, k_b = ω_c² Δt, so θ(s) = [(2ζω_c s + ω_c²) θ_acc + s² θ_gyro]/(s² + 2ζω_c s + ω_c²);
+   one gain pair at rest (0.5 Hz), one moving (0.05 Hz).
    (b) Kalman filter (:func:`kf_step`) on x = (θ, θ̇, b): constant-rate model with
    white angular acceleration (PSD q_θ̈) and random-walk bias (PSD q_b);
-   measurements z_g = θ̇ + b (gyro y, R_g) and z_a = θ_acc (R_a), applied as
-   sequential scalar updates with the Joseph form (identical to filterpy's joint
-   update for diagonal R; tested).  A saturated gyro skips the gyro update, a
-   rejected accelerometer skips the accel update.
+   measurements z_g = θ̇ + b (gyro y, R_g) and z_a = θ_acc (variance r_a per step,
+   :func:`accel_variance`: sensor noise at rest, plus ((σ_u0 + κ|ω|)/g)² moving, for
+   the acceleration of O that nothing measures), applied as sequential scalar
+   updates with the Joseph form (identical to filterpy's joint update; tested).
+   A saturated gyro skips the gyro update, a rejected accelerometer skips the accel
+   update.  kf_step is a batched restatement of filterpy's predict/update (one
+   ``KalmanFilter`` object per trial would be too slow for Monte Carlo);
+   :func:`filterpy_filter` builds the equivalent filterpy object.
 
 3. Wheels and yaw (:func:`wheel_step`, :func:`yaw_step`).  Each wheel angle is
    tracked by a steady-state α–β filter on the encoder counts (piecewise-constant
@@ -44,9 +56,22 @@ the accelerometer reads f = (−g sinθ, 0, g cosθ), θ_acc = atan2(−f_x, f_z
    gyro, its slowly varying offset (x/z gyro bias) removed by a first-order
    complementary correction toward the encoder yaw rate Ω_e = r(ω_R − ω_L)/(2d).
 
+Order of one control step (:func:`estimator_step`; a C port must follow it):
+
+    1. b⁻ = tilt filter's current bias; ω_c = (ω_x, ω_y − b⁻, ω_z); θ⁻ = θ + Δt ω_c,y
+    2. θ_g += Δt ω_c,y;  m_L, m_R = counts · 2π/cpr;  φ = θ_g + (m_L + m_R)/2
+    3. α–β on (m_L, m_R, φ) → wheel speeds ω_L, ω_R and φ̇;  v = r φ̇
+    4. front end (ω_c, f, v, θ⁻, clip flags) → θ_acc, rejected, still, |ω_c|
+    5. first step only: θ = θ_acc (when reset without θ0)
+    6. CF: cf_step(ω_y raw, ...) | KF: r_a = accel_variance(still, |ω_c|); kf_step(ω_y raw, ...)
+       (both take the raw ω_y: they estimate the bias themselves)
+    7. yaw_step(ω raw, θ (after step 6), ω_L, ω_R)
+
 References: W. Higgins, "A comparison of complementary and Kalman filtering",
 IEEE Trans. AES 11(3), 1975; R. Mahony et al., IEEE TAC 53(5), 2008; P. Kalata,
-"The tracking index", IEEE Trans. AES 20(2), 1984; R. Labbe, filterpy.
+"The tracking index", IEEE Trans. AES 20(2), 1984; I. Skog et al., "Zero-velocity
+detection: an algorithm evaluation", IEEE Trans. BME 57(11), 2010 (rest detection);
+R. Labbe, filterpy.
 """
 from __future__ import annotations
 

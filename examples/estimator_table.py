@@ -24,7 +24,11 @@ compensation of ω̇×p + ω×(ω×p) (item c), "raw" = without; all with magnit
 
 Usage::
 
-    python examples/estimator_table.py [--out DIR-or-file] [--trials N] [--seed S]
+    python examples/estimator_table.py [--out DIR-or-file] [--trials N] [--seed S] [--gyro-scale-error S]
+
+``--gyro-scale-error`` (std of the per-axis gyro scale-factor error, e.g. 0.01 for 1 %; default 0,
+the vehicle file has none) shows what the gyro-dominated tilt-up estimate costs when the gyro's
+scale is off.
 
 Writes a Markdown table (default name ``estimator_table.md``; also printed) and a JSON file
 beside it with the same numbers.  Default ``--out``: ``examples/out/estimator_table.md``.
@@ -39,7 +43,7 @@ import tempfile
 from pathlib import Path
 
 from controllers.estimators import TiltFilter, design_estimator, pitch_error, run_estimator
-from plants.sensors import balancing_truth, plant_truth, sense, tiltup_truth, trial_generators
+from plants.sensors import ImuParams, balancing_truth, plant_truth, sense, tiltup_truth, trial_generators
 
 DEFAULT_NAME = "estimator_table.md"
 HERE = Path(__file__).resolve().parent
@@ -66,14 +70,15 @@ def output_path(arg: str | None) -> Path:
     return path
 
 
-def cases(trials: int, seed: int):
-    """(name, truth description, record, window) for every scored case."""
+def cases(trials: int, seed: int, gyro_scale_error: float = 0.0):
+    """(name, record, window) for every scored case."""
+    ip = ImuParams.from_vehicle(VEHICLE, gyro_scale_error=gyro_scale_error)
     mb = plant_truth(SCENARIO, still_time=2.0)
     rd = tiltup_truth(VEHICLE, yaw_rate=5.6, ramp_time=0.5, still_time=2.0)
     bal = balancing_truth(VEHICLE, duration=10.0, still_time=2.0)
-    rec_mb = sense(mb, VEHICLE, trial_generators([seed, 0], trials))
-    rec_rd = sense(rd, VEHICLE, trial_generators([seed, 1], trials))
-    rec_bal = sense(bal, VEHICLE, trial_generators([seed, 2], trials))
+    rec_mb = sense(mb, VEHICLE, trial_generators([seed, 0], trials), imu_params=ip)
+    rec_rd = sense(rd, VEHICLE, trial_generators([seed, 1], trials), imu_params=ip)
+    rec_bal = sense(bal, VEHICLE, trial_generators([seed, 2], trials), imu_params=ip)
     ev = mb.events
     return [
         ("tilt-up to 10 deg (multibody)", rec_mb, (ev["yaw_start"], ev["handover"])),
@@ -83,9 +88,9 @@ def cases(trials: int, seed: int):
     ]
 
 
-def table(trials: int, seed: int) -> dict:
-    out = {"trials": trials, "seed": seed, "vehicle": VEHICLE, "cases": {}}
-    for name, rec, window in cases(trials, seed):
+def table(trials: int, seed: int, gyro_scale_error: float = 0.0) -> dict:
+    out = {"trials": trials, "seed": seed, "vehicle": VEHICLE, "gyro_scale_error": gyro_scale_error, "cases": {}}
+    for name, rec, window in cases(trials, seed, gyro_scale_error):
         rows = {}
         for comp in (True, False):
             tag = "comp" if comp else "raw"
@@ -107,8 +112,9 @@ def markdown(res: dict) -> str:
     body = "".join("| " + r + " | " + " | ".join(
         f"{res['cases'][c]['rows'][r]['rms_deg']:.3f} / {res['cases'][c]['rows'][r]['max_deg']:.2f}"
         for c in names) + " |\n" for r in rows)
+    scale = f", gyro scale error {res['gyro_scale_error']:g} (std)" if res["gyro_scale_error"] else ""
     return (f"Pitch error, RMS / max in degrees, {res['trials']} noise trials (seed {res['seed']}), "
-            f"vehicle `{res['vehicle']}`.\n\n" + head + body)
+            f"vehicle `{res['vehicle']}`{scale}.\n\n" + head + body)
 
 
 def _write(path: Path, text: str) -> None:
@@ -123,11 +129,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="output file or directory (default examples/out/estimator_table.md)")
     ap.add_argument("--trials", type=int, default=4, help="noise trials per case (default 4)")
     ap.add_argument("--seed", type=int, default=6, help="root seed (default 6)")
+    ap.add_argument("--gyro-scale-error", type=float, default=0.0,
+                    help="std of the gyro scale-factor error per axis, 1 (default 0)")
     args = ap.parse_args(argv)
     if args.trials < 1:
         print(f"--trials = {args.trials}: must be >= 1", file=sys.stderr)
         return 2
-    res = table(args.trials, args.seed)
+    if not (args.gyro_scale_error >= 0 and args.gyro_scale_error < 1):
+        print(f"--gyro-scale-error = {args.gyro_scale_error}: must be in [0, 1)", file=sys.stderr)
+        return 2
+    res = table(args.trials, args.seed, args.gyro_scale_error)
     md = markdown(res)
     path = output_path(args.out)
     _write(path, md)
