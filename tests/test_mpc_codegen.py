@@ -1,0 +1,119 @@
+"""Software-in-the-loop test of the MPC exported as OSQP-generated embedded C (controllers/mpc_codegen.py).
+
+The generated solver and our C99 step are compiled with the system compiler (our files with
+-std=c99 -Wall -Wextra -Werror), loaded through ctypes and driven with the same closed-loop state
+sequence as the Python LinearMpc: the commands agree within 1e-9 relative in double (the same
+ADMM iterations in the same order: identical status and iteration counts), within a stated
+tolerance in float, and a failed solve falls back to the same saturated LQR in both.  Then the
+C controller alone closes the loop and meets the limits.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers import mpc as M
+from controllers import mpc_codegen as CG
+from plants.linearise import linearise
+
+VEH = "reference"
+BRYSON = (1.0, 0.1, 0.5, 1.0, 1.0, 100.0)
+
+pytestmark = pytest.mark.skipif(CG.compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return M.DiscreteLinearModel.from_linearisation(linearise(VEH, None, delay_samples=0))
+
+
+def make(model, form=None, **osqp):
+    kw = {} if form is None else {"formulation": form}
+    return M.LinearMpc.for_vehicle(VEH, model, M.MpcSettings(horizon=30, bryson_state_max=BRYSON, osqp=osqp, **kw))
+
+
+def start(model):
+    x = model.x_eq.copy()
+    x[model.state_index("theta")] = 0.3      # saturates the wheel torques and the soft tilt bound
+    x[model.state_index("theta_dot")] = 0.5
+    return x
+
+
+def plant(model, x, u):
+    return model.x_eq + model.A @ (x - model.x_eq) + model.B @ (u - model.u_eq)
+
+
+def compare(py, c, model, steps, drive="python"):
+    """Both controllers see the same states; the plant is driven by ``drive``'s command."""
+    x = start(model)
+    py.reset()
+    c.reset()
+    rows = []
+    for _ in range(steps):
+        a, b = py.step(x), c.step(x)
+        rows.append((a, b))
+        x = plant(model, x, a.u if drive == "python" else b.u)
+    return rows
+
+
+@pytest.mark.parametrize("form", list(M.Formulation), ids=lambda f: f.value)
+def test_c_double_equals_python(model, form, tmp_path):
+    py = make(model, form)
+    c = CG.compile_mpc(py, tmp_path, precision="double")
+    rows = compare(py, c, model, 300)
+    assert sum(a.status is M.SolverStatus.OSQP_SOLVED for a, _ in rows) > 250
+    assert any(np.any(np.isclose(np.abs(a.u[:2]), 1.2, rtol=1e-6)) for a, _ in rows), "constraints should be active"
+    for a, b in rows:
+        assert a.status is b.status and a.fallback == b.fallback and a.iterations == b.iterations
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-9, atol=1e-9 * 1.2)
+    assert c.fallbacks == py.stats.fallbacks and c.steps == py.stats.steps == 300
+
+
+def test_c_float_within_tolerance(model, tmp_path):
+    # float: ADMM in single precision reaches the same 1e-3 tolerance by a possibly different
+    # iterate, so the commands agree to the solver tolerance scale, not bit for bit.
+    py = make(model)
+    c = CG.compile_mpc(py, tmp_path, precision="float")
+    rows = compare(py, c, model, 300)
+    both = [(a, b) for a, b in rows if not a.fallback and not b.fallback]
+    assert len(both) > 250
+    err = max(float(np.max(np.abs(a.u - b.u))) for a, b in both)
+    assert err <= 0.05, f"float C vs double Python: {err:.3g} N m"     # stated tolerance: 0.05 N m (4 % of 1.2 N m)
+
+
+def test_c_fallback_equals_python_fallback(model, tmp_path):
+    py = make(model, max_iter=1)
+    c = CG.compile_mpc(py, tmp_path)
+    rows = compare(py, c, model, 20)
+    for a, b in rows:
+        assert a.fallback and b.fallback and b.status is M.SolverStatus.OSQP_MAX_ITER_REACHED
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-12, atol=1e-12)
+    assert c.fallbacks == 20 == py.stats.fallbacks
+
+
+def test_c_in_the_loop_respects_limits(model, tmp_path):
+    py = make(model)
+    c = CG.compile_mpc(py, tmp_path)
+    cons = py.qp.constraints
+    x = x0 = start(model)
+    c.reset()
+    for _ in range(2500):                     # 5 s (the position loop's slowest pole is ~2 s)
+        st = c.step(x)
+        assert np.all(st.u <= cons.u_max) and np.all(st.u >= cons.u_min)
+        x = plant(model, x, st.u)
+        assert np.all(np.abs(cons.C_bound @ x) <= cons.w_max * (1 + 1e-3))
+    P = py.qp.P_terminal
+    assert (x - model.x_eq) @ P @ (x - model.x_eq) < 1e-2 * (x0 - model.x_eq) @ P @ (x0 - model.x_eq)
+    assert c.fallbacks <= 0.01 * c.steps
+
+
+def test_export_files_and_bad_arguments(model, tmp_path):
+    py = make(model)
+    exp = CG.export_mpc_c(py, tmp_path / "e", prefix="bal_")
+    h = exp.header.read_text()
+    assert "#define BAL_NX 6" in h and "u = u_eq - K (x - x_eq)" in h
+    assert (exp.osqp_dir / "bal_workspace.c").exists()
+    with pytest.raises(CG.CodegenError, match="precision"):
+        CG.export_mpc_c(py, tmp_path / "f", precision="half")
+    with pytest.raises(CG.CodegenError, match="C identifier"):
+        CG.export_mpc_c(py, tmp_path / "g", prefix="1bad-")
