@@ -508,7 +508,7 @@ class HoldCase(NamedTuple):
     theta0_deg: float            #: deg, initial tilt
     theta_dot0: float            #: rad/s, initial pitch rate
     yaw_rate0: float             #: rad/s, initial yaw rate (0: the nominal LQR; else the schedule, braked)
-    held: bool                   #: settled (|θ| ≤ settle_deg over the last 0.5 s), never past 45°, no wheel slip
+    held: bool                   #: settled (|θ| ≤ settle_deg over the last 0.5 s) and never past 45°
     max_theta_deg: float         #: deg, max |θ| over the whole run
     settle_theta_deg: float      #: deg, max |θ| over the last 0.5 s
     final_yaw_rate: float        #: rad/s
@@ -600,7 +600,8 @@ def hold_check(vehicle, design: BalanceDesign, *, cases=None) -> HoldCheck:
     for i, (a, b, c) in enumerate(starts):
         mx = float(np.degrees(np.max(np.abs(th[:, i]))))
         st_deg = float(np.degrees(np.max(np.abs(th[-settle:, i]))))
-        held = bool(np.isfinite(mx) and mx < 45.0 and st_deg <= st.hold_settle_deg and not slipped[i])
+        # Held: settled, never fallen.  A wheel slip on the way is reported separately (``slipped``).
+        held = bool(np.isfinite(mx) and mx < 45.0 and st_deg <= st.hold_settle_deg)
         out.append(HoldCase(math.degrees(a), b, c, held, mx, st_deg, float(plant.x[i, 8]), float(abs(xb[i, 0] - s0[i])),
                             float(peak[i]), float(sat[i] / steps), bool(slipped[i])))
     return HoldCheck(tuple(out), steps * T, st.hold_brake_rate, st.hold_settle_deg, plant.settings.dt)

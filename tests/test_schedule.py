@@ -227,6 +227,7 @@ def test_saturated_lqr_holds_10deg_and_schedule_catches_handover_states(designs)
     cases = [(th, 1.0, 0.0), (-th, 0.0, 0.0), (th, 0.0, 6.0), (th, -1.0, 6.0)]
     hc = hold_check(v, d, cases=cases)
     assert [c.held for c in hc.cases] == [True] * 4
+    assert not any(c.slipped for c in hc.cases)
     nominal = hc.cases[0]
     assert nominal.peak_wheel_torque == pytest.approx(v.motors.wheel.torque_limit)
     assert nominal.saturated_fraction > 0

@@ -196,15 +196,19 @@ def _hold(ctx: DesignContext):
     catch = [c for c in hc.cases if c.yaw_rate0 != 0]
     out = {"hold": {"duration_s": hc.duration, "brake_rate": hc.brake_rate, "settle_deg": hc.settle_deg,
                     "plant_dt": hc.plant_dt, "nominal_held": all(c.held for c in nominal),
-                    "catch_held": all(c.held for c in catch), "cases": cases}}
+                    "catch_held": all(c.held for c in catch), "slipped": sum(c.slipped for c in hc.cases),
+                    "cases": cases}}
     lines = [f"saturated hold on the nonlinear plant (contact, torque limits {ctx.design.u_max[0]:.3g} N m per wheel), "
              f"{hc.duration:.3g} s; yaw braked at {hc.brake_rate:.3g} rad/s^2 with scheduled gains; held = |theta| <= "
-             f"{hc.settle_deg:g} deg over the last 0.5 s, no slip:"]
+             f"{hc.settle_deg:g} deg over the last 0.5 s, never past 45 deg:"]
     for c in hc.cases:
         lines.append(f"  theta0 {c.theta0_deg:+5.1f} deg, theta_dot0 {c.theta_dot0:+5.2f} rad/s, Omega0 {c.yaw_rate0:+5.2f} rad/s: "
                      f"{'held' if c.held else 'NOT held'} (max |theta| {_fmt(c.max_theta_deg, '.3g')} deg, last 0.5 s "
                      f"{_fmt(c.settle_theta_deg, '.2g')} deg, peak wheel torque {c.peak_wheel_torque:.3g} N m, "
-                     f"saturated {100 * c.saturated_fraction:.1f} % of steps{', slipped' if c.slipped else ''})")
+                     f"saturated {100 * c.saturated_fraction:.1f} % of steps{', a wheel slipped' if c.slipped else ''})")
+    if out["hold"]["slipped"]:
+        lines.append(f"  {out['hold']['slipped']} of {len(hc.cases)} starts slipped a wheel on the way (friction "
+                     f"{ctx.vehicle.ground.friction:g})")
     return out, lines
 
 
