@@ -24,8 +24,15 @@ the generated functions are evaluated on that manifold and their rows for ż and
 wheel normal loads.
 
 The rolling fast path (both wheels rolling, see ``rolling_expressions``) is generated from the same
-M by projection onto the 4 independent speeds; tests/test_derive.py checks it against a
-KanesMethod with the nonholonomic rolling constraints.
+M by projection onto the 4 independent speeds ν = (v, Ω, θ̇, ω_f), (Tᵀ M T) ν̇ = Tᵀ(f + τ − M w),
+with the flywheel row eliminated first (Schur complement; a 3×3 SPD system remains).  Every
+expression is expanded as a polynomial in sin θ, cos θ, the speeds and the torques, reduced with
+sin² + cos² = 1, and each parameter-only coefficient becomes a κ_j (``rolling_coefficients``,
+evaluated once per plant model), so what runs per evaluation is a short polynomial
+(:class:`_Hoister`, then ``sympy.cse``).  tests/test_derive.py re-derives and compares the source,
+evaluates the generated functions against the sympy expressions at random points, and checks the
+fast path against an independent KanesMethod with the nonholonomic rolling constraints (speeds
+ordered independent ν, dependent v_lat, ω_L, ω_R).
 
 Wheel contact (at φ = 0) of wheel i at y = s_i d (s_L = +1, s_R = −1) has velocity
 (v − s_i d ψ̇ − r(θ̇ + ω_i), v_lat + r φ̇, v_z + s_i d φ̇), linear in u with a constant Jacobian.
@@ -445,9 +452,13 @@ class _Printer(PythonCodePrinter):
         return f"({self._print(b)})**({self._print(ex)})"
 
 
-def generate(path: Path | None = None) -> str:
-    model = build_model()
-    ex = derived_expressions(model)
+def generate(path: Path | None = None, model=None, ex=None) -> str:
+    """The source of plants/generated/dynamics.py (written to ``path`` if given).
+
+    ``model`` / ``ex``: a :func:`build_model` result and its :func:`derived_expressions`, to reuse.
+    """
+    model = build_model() if model is None else model
+    ex = derived_expressions(model) if ex is None else ex
     th, us = ex["theta"], ex["u"]
     pn = list(PARAM_NAMES)
     ua = ["theta"] + [str(s) for s in us]
@@ -464,7 +475,6 @@ def generate(path: Path | None = None) -> str:
     src += _emit_coefficients(kdefs, pn)
     for name, (args, exprs) in funcs.items():
         src += _emit_fast(name, args, exprs)
-    # Only used (and thus only generated) speeds appear; u3, u4 are substituted to 0 already.
     if path is not None:
         path.write_text(src)
     return src

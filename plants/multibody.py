@@ -28,8 +28,15 @@ Motors: torque saturates at ±τ_max; in the driving direction the available tor
 to zero over the last ``speed_taper`` fraction of the speed limit (braking always gets full torque).
 Optional speed servos: τ = K (ω_set − ω) before the limits.
 
+Two evaluation paths give the same ẋ and Aux to rounding (tests/test_multibody.py): the general
+one above (any contact mode, holds; the reference) and, when every trial rolls without a hold, the
+rolling fast path at the end of this module (generated polynomial in sin θ, cos θ and the speeds
+with per-model coefficients κ, a 3×3 LDLᵀ, no per-trial matrices; see plants/derive.py).
+
 Integrator: classic RK4 at a fixed step ``dt`` (default 0.5 ms, four substeps of the 2 ms control
-period); the contact modes are frozen within a step.  The step is set by the stiffest regularised
+period); the contact modes are frozen within a step.  On the fast path the step runs on the
+transposed state (13, n) and the contact forces are evaluated only at the first stage (the only
+Aux it returns).  The step is set by the stiffest regularised
 terms (the wheel slip law, slope μN/v_ε on the wheel's effective mass I_w/r², and the hull spring).
 Measured on the reference tilt-up from lying with slip and hull contact (tests/test_multibody.py,
 ``test_integrator_converges_with_contact_and_slip``): θ after 0.5 s differs from a 0.125 ms run by

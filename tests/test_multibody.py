@@ -233,3 +233,101 @@ def test_integrator_converges_with_contact_and_slip():
     assert e05 < math.radians(0.2)
     assert e2 > 5 * e05
     assert ref[S.THETA] < math.radians(50)       # it is rising: the comparison is not of a body at rest
+
+
+def _random_states(rng, p, n, theta_range=(-1.75, 1.75)):
+    """Rolling states, then nudged off the constraint manifold (so the Baumgarte terms are active)."""
+    X = np.stack([rolling_state(p, theta=rng.uniform(*theta_range), theta_dot=rng.normal(0, 1.5),
+                                yaw_rate=rng.normal(0, 3), forward_speed=rng.normal(0, 0.5),
+                                flywheel_speed=rng.uniform(-1200, 1200), yaw=rng.uniform(-3, 3)) for _ in range(n)])
+    X[:, S.VLAT] += rng.normal(0, 0.01, n)
+    X[:, S.WL_SPEED] += rng.normal(0, 0.1, n)
+    X[:, S.WR_SPEED] += rng.normal(0, 0.1, n)
+    return X
+
+
+def test_fast_path_equals_general_path_with_hull_contact_and_motor_limits():
+    """rhs_rolling (generated polynomial, 3x3 LDL) = rhs_general (13x13 LU per trial) for ẋ and every Aux
+    field; states off the manifold, some on the hull, torques beyond the limits, motors in the taper band."""
+    from plants.multibody import rhs_general, rhs_rolling
+    rng = np.random.default_rng(11)
+    n = 40
+    model = PlantModel.from_vehicle(REF, n)
+    X = _random_states(rng, model.p[0], n)
+    X[:4, S.WL_SPEED] = [59.0, -59.5, 60.5, 10.0]            # inside / past the 5 % taper band of 60 rad/s
+    lo, hi = model.hull_free[:, 0]
+    X[4:8, S.THETA] = [hi + 0.01, hi + 0.03, hi + 0.06, lo - 0.02]   # hull corners below the floor
+    U = rng.uniform(-2.0, 2.0, size=(n, 3))                   # beyond the 1.2 N m wheel limit
+    stick = np.ones((n, 2), bool)
+    xa, aa = rhs_rolling(X, U, model)
+    xb, ab = rhs_general(X, U, stick, model)
+    assert np.sum(ab.hull_normal > 0) >= 4                    # the hull really is in contact for some
+    np.testing.assert_allclose(xa, xb, rtol=1e-10, atol=1e-9)
+    for name in ("normal", "ground", "slip", "hull_normal", "tau", "hold"):
+        np.testing.assert_allclose(getattr(aa, name), getattr(ab, name), rtol=1e-10, atol=1e-8, err_msg=name)
+
+
+def test_rk4_fast_path_equals_rk4_on_the_general_path_and_mixed_batches_split():
+    from plants.multibody import rhs_general, rk4_step
+    rng = np.random.default_rng(12)
+    n = 16
+    model = PlantModel.from_vehicle(REF, n)
+    X = _random_states(rng, model.p[0], n)
+    U = rng.uniform(-1.0, 1.0, size=(n, 3))
+    dt = 5e-4
+    stick = np.ones((n, 2), bool)
+    x1, aux1 = rk4_step(X, U, stick, model, dt)
+
+    def general_rk4(x, st):
+        k1, a = rhs_general(x, U, st, model)
+        k2, _ = rhs_general(x + 0.5 * dt * k1, U, st, model)
+        k3, _ = rhs_general(x + 0.5 * dt * k2, U, st, model)
+        k4, _ = rhs_general(x + dt * k3, U, st, model)
+        return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), a
+    x2, aux2 = general_rk4(X, stick)
+    np.testing.assert_allclose(x1, x2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(aux1.normal, aux2.normal, rtol=1e-10, atol=1e-8)
+    # Mixed contact modes: the rolling trials take the fast path, the others the general one, merged in order.
+    stick[::3, 0] = False
+    stick[1::4, 1] = False
+    x3, aux3 = rk4_step(X, U, stick, model, dt)
+    x4, aux4 = general_rk4(X, stick)
+    np.testing.assert_allclose(x3, x4, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(aux3.ground, aux4.ground, rtol=1e-10, atol=1e-8)
+
+
+def test_hull_free_interval_is_exact():
+    """Inside (lo, hi) every hull corner is above the floor; just outside, the lowest one is below it."""
+    model = PlantModel.from_vehicle(REF, 1)
+    lo, hi = model.hull_free[:, 0]
+    r = REF.wheels.radius
+    cs = model.corners[0]
+
+    def lowest(th):
+        return r + np.min(-np.sin(th) * cs[:, 0] + np.cos(th) * cs[:, 2])
+    assert -np.pi < lo < 0 < hi < np.pi
+    for th in np.linspace(lo, hi, 2001)[1:-1]:
+        assert lowest(th) > 0
+    assert lowest(hi + 1e-6) < 0 and lowest(lo - 1e-6) < 0
+    from plants.multibody import rest_angle
+    assert hi == pytest.approx(rest_angle(REF), abs=1e-8)   # the front edge touches at the rest angle
+
+
+def test_plant_model_is_validated_and_its_parameters_read_only():
+    from dataclasses import replace
+    from plants.checks import InputError
+    model = PlantModel.from_vehicle(REF, 2)
+    with pytest.raises(ValueError):
+        model.p[0, 0] = 1.0                                   # κ were derived from p: no silent edits
+    with pytest.raises(InputError, match="corners"):
+        replace(model, corners=model.corners[:1])
+    with pytest.raises(InputError, match="finite"):
+        replace(model, p=np.where(np.arange(model.p.shape[1]) == 3, np.nan, model.p))
+    with pytest.raises(InputError, match="speed_taper"):
+        replace(model, speed_taper=0.0)
+    # A replaced model recomputes κ: halving every mass changes them.
+    p2 = model.p.copy()
+    from plants.generated.dynamics import PARAM_NAMES
+    for name in ("m_c", "m_f", "m_w"):
+        p2[:, PARAM_NAMES.index(name)] *= 0.5
+    assert not np.allclose(replace(model, p=p2).kappa[3], model.kappa[3])
