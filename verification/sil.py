@@ -1,0 +1,402 @@
+"""Software in the loop: the exported C controller against the Python controller it was ported from.
+
+Three pieces:
+
+* :func:`build_library` writes the export (controllers/export.py: tiltup_params.h and the C step of
+  controllers/c/) into a directory with the host helpers of ``controllers/c/tiltup_sil.c`` and
+  compiles them with the system compiler, ``cc -std=c99 -Wall -Wextra -Werror -O2 -shared -fPIC``;
+  :class:`CController` loads the result with ctypes (structs as numpy structured arrays whose
+  sizes are checked against the library's ``tiltup_sizeof_*``, and the library's inputs hash
+  against the artefact's).
+* Replays (:func:`replay_python`, :func:`replay_c`): the same recorded sensor sequence
+  (:class:`SensorLog`: ControlSample fields and the flywheel speed per control step) through a
+  fresh Python estimator + supervisor (built by verification/system.build_system, exactly as the
+  closed loop builds them) and through the C step; :func:`compare` reports the step-by-step
+  command differences and the mode sequences.
+* Closed loop with C in place of Python (:func:`controller_loop`): :class:`SensorTap` takes the
+  estimator's slot of verification/closed_loop.ClosedLoop (it passes the ControlSample through and
+  records it), :class:`ControllerDispatch` takes the supervisor's slot and routes each trial to a
+  controller block — :class:`CBlock` (the C step) or :class:`PythonBlock` (Estimator then
+  Supervisor) — with the same ``reset``/``step`` protocol.  Giving two trials the same seed and
+  different blocks runs the C and the Python controller on identical plants and sensor noise.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import subprocess
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from controllers.estimators import TiltFilter, design_estimator
+from controllers.export import PRECISIONS, c_files, export_controller, write_files
+from controllers.supervisor import SupervisorOutput, SupervisorSettings
+from plants.checks import InputError
+from plants.sensors import ControlSample
+from .closed_loop import ClosedLoop, LoopSettings
+
+__all__ = ["CFLAGS", "SilError", "controller_artefact", "build_library", "CController", "SensorLog", "Replay",
+           "replay_python", "replay_c", "compare", "SensorTap", "CBlock", "PythonBlock", "ControllerDispatch",
+           "controller_loop"]
+
+#: compiler flags of the issue (plus -O2); the tests add stricter warnings on top
+CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
+SIL_SOURCE = "tiltup_sil.c"
+
+
+class SilError(InputError):
+    """The C controller could not be built or loaded, or does not match its artefact."""
+
+
+def controller_artefact(design, *, supervisor: SupervisorSettings = SupervisorSettings(),
+                        tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True) -> dict:
+    """The export of ``design`` with the estimator verification/system.build_system would build."""
+    est = design_estimator(design.vehicle, tilt=tilt_filter, compensate=compensate)
+    return export_controller(design, est, supervisor)
+
+
+def build_library(artefact: dict, out_dir, precision: str = "double", *, cc: str | None = None,
+                  extra_flags: Sequence[str] = ()) -> Path:
+    """Write the C export of ``artefact`` into ``out_dir`` and compile it to a shared library."""
+    if precision not in PRECISIONS:
+        raise SilError(f"precision = {precision!r}: expected one of {PRECISIONS}")
+    out = Path(out_dir)
+    files = c_files(artefact, precision)
+    files[SIL_SOURCE] = (resources.files("controllers") / "c" / SIL_SOURCE).read_text(encoding="utf-8")
+    write_files(out, files)
+    compiler = cc or os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if compiler is None:
+        raise SilError("no C compiler found (set CC)")
+    lib = out / f"libtiltup_{precision}.so"
+    cmd = [compiler, *CFLAGS, *extra_flags, "-shared", "-fPIC", "-o", str(lib),
+           str(out / "tiltup_controller.c"), str(out / SIL_SOURCE), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0 or res.stderr.strip():
+        raise SilError(f"{' '.join(cmd)}: exit {res.returncode}: {res.stderr.strip()}")
+    return lib
+
+
+def _dtypes(real):
+    inp = np.dtype([("gyro", real, (3,)), ("accel", real, (3,)), ("gyro_saturated", np.int32),
+                    ("accel_saturated", np.int32), ("counts", np.int32, (2,)), ("flywheel_speed", real)], align=True)
+    out = np.dtype([("command", real, (3,)), ("unclipped", real, (3,)), ("x_bal", real, (6,)), ("lyapunov", real),
+                    ("level", real), ("yaw_rate_command", real), ("mode", np.int32), ("status", np.int32),
+                    ("switched", np.int32), ("accel_rejected", np.int32)], align=True)
+    return inp, out
+
+
+class CController:
+    """The compiled C step, loaded with ctypes (one state struct per trial, allocated here)."""
+
+    def __init__(self, library, artefact: dict | None = None):
+        self.path = Path(library)
+        try:
+            self.lib = ctypes.CDLL(str(self.path))
+        except OSError as exc:
+            raise SilError(f"{self.path}: cannot load: {exc}") from None
+        L = self.lib
+        for name in ("tiltup_sizeof_state", "tiltup_sizeof_input", "tiltup_sizeof_output", "tiltup_sizeof_real"):
+            getattr(L, name).restype = ctypes.c_size_t
+        L.tiltup_inputs_hash.restype = ctypes.c_char_p
+        p = ctypes.c_void_p
+        L.tiltup_init.argtypes = [p]
+        L.tiltup_step.argtypes = [p, p, p]
+        L.tiltup_step_many.argtypes = [p, p, p, ctypes.c_int32]
+        L.tiltup_run.argtypes = [p, p, p, ctypes.c_int32]
+        L.tiltup_bench.argtypes = [p, ctypes.c_int32, ctypes.c_int32, p, p]
+        L.tiltup_bench.restype = ctypes.c_double
+        rs = L.tiltup_sizeof_real()
+        self.real = {4: np.float32, 8: np.float64}.get(rs)
+        if self.real is None:
+            raise SilError(f"{self.path}: sizeof(tiltup_real) = {rs}")
+        self.precision = "float" if rs == 4 else "double"
+        self.input_dtype, self.output_dtype = _dtypes(self.real)
+        for what, dt, fn in (("input", self.input_dtype, L.tiltup_sizeof_input),
+                             ("output", self.output_dtype, L.tiltup_sizeof_output)):
+            if dt.itemsize != fn():
+                raise SilError(f"{self.path}: sizeof(tiltup_{what}) = {fn()} but the loader's layout has {dt.itemsize}")
+        self.state_size = int(L.tiltup_sizeof_state())
+        self.inputs_hash = L.tiltup_inputs_hash().decode("ascii")
+        if artefact is not None and artefact["inputs_hash"] != self.inputs_hash:
+            raise SilError(f"{self.path}: built from {self.inputs_hash}, the artefact is {artefact['inputs_hash']}")
+        self.states = None
+
+    @staticmethod
+    def _ptr(a: np.ndarray):
+        return ctypes.c_void_p(a.ctypes.data)
+
+    # -- batched step over trials (the closed-loop block protocol) --------------------------
+    def reset(self, n: int) -> None:
+        self.states = np.zeros((n, self.state_size), np.uint8)
+        for i in range(n):
+            self.lib.tiltup_init(self._ptr(self.states[i]))
+
+    def step(self, inputs: np.ndarray) -> np.ndarray:
+        """One control step of every trial: ``inputs`` (n,) of :attr:`input_dtype` → outputs (n,)."""
+        inputs = np.ascontiguousarray(inputs, dtype=self.input_dtype)
+        n = inputs.shape[0]
+        if self.states is None or self.states.shape[0] != n:
+            raise SilError(f"CController.step: reset({n}) first")
+        out = np.zeros(n, self.output_dtype)
+        self.lib.tiltup_step_many(self._ptr(self.states), self._ptr(inputs), self._ptr(out), n)
+        return out
+
+    # -- whole sequences -----------------------------------------------------------------
+    def run(self, sequence: np.ndarray) -> np.ndarray:
+        """A sequence (K,) of inputs through one freshly initialised controller → outputs (K,)."""
+        seq = np.ascontiguousarray(sequence, dtype=self.input_dtype)
+        state = np.zeros(self.state_size, np.uint8)
+        out = np.zeros(seq.shape[0], self.output_dtype)
+        self.lib.tiltup_run(self._ptr(state), self._ptr(seq), self._ptr(out), seq.shape[0])
+        return out
+
+    def bench(self, sequence: np.ndarray, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+        """(per-pass mean ns per step (repeats,), per-step ns (repeats, K)) timed in C (clock_gettime)."""
+        seq = np.ascontiguousarray(sequence, dtype=self.input_dtype)
+        loop = np.zeros(repeats)
+        steps = np.zeros((repeats, seq.shape[0]))
+        self.lib.tiltup_bench(self._ptr(seq), seq.shape[0], repeats, self._ptr(loop), self._ptr(steps))
+        return loop, steps
+
+    def inputs(self, sample: ControlSample, flywheel_speed) -> np.ndarray:
+        """ControlSample (n trials) + flywheel speed (n,) → inputs (n,)."""
+        n = np.asarray(sample.gyro).shape[0]
+        a = np.zeros(n, self.input_dtype)
+        a["gyro"] = sample.gyro
+        a["accel"] = sample.accel
+        a["gyro_saturated"] = np.asarray(sample.gyro_saturated, bool)
+        a["accel_saturated"] = np.asarray(sample.accel_saturated, bool)
+        counts = np.asarray(sample.counts)
+        if np.any(np.abs(counts) > np.iinfo(np.int32).max):
+            raise SilError("encoder counts beyond the firmware's int32 counters")
+        a["counts"] = counts
+        a["flywheel_speed"] = flywheel_speed
+        return a
+
+
+# --- recorded sensor sequences ------------------------------------------------------------------
+
+class SensorLog(NamedTuple):
+    """What a controller received per control step k (K steps, n trials), SI."""
+    gyro: np.ndarray             #: (K, n, 3) rad/s
+    accel: np.ndarray            #: (K, n, 3) m/s²
+    gyro_saturated: np.ndarray   #: (K, n) bool
+    accel_saturated: np.ndarray  #: (K, n) bool
+    counts: np.ndarray           #: (K, n, 2) int64
+    flywheel_speed: np.ndarray   #: (K, n) rad/s
+
+    @classmethod
+    def empty(cls, K: int, n: int) -> "SensorLog":
+        return cls(np.zeros((K, n, 3)), np.zeros((K, n, 3)), np.zeros((K, n), bool), np.zeros((K, n), bool),
+                   np.zeros((K, n, 2), np.int64), np.zeros((K, n)))
+
+    def sample(self, k: int, trials=slice(None)) -> ControlSample:
+        return ControlSample(self.gyro[k, trials], self.accel[k, trials], self.gyro_saturated[k, trials],
+                             self.accel_saturated[k, trials], self.counts[k, trials])
+
+    def trial(self, i: int) -> "SensorLog":
+        """Trial i alone (n = 1)."""
+        return SensorLog(*(a[:, i:i + 1] for a in self))
+
+    @property
+    def steps(self) -> int:
+        return self.gyro.shape[0]
+
+
+class Replay(NamedTuple):
+    """Controller outputs over a replayed SensorLog, (K, n, …)."""
+    command: np.ndarray
+    unclipped: np.ndarray
+    mode: np.ndarray
+    status: np.ndarray
+    x_bal: np.ndarray
+    lyapunov: np.ndarray
+    level: np.ndarray
+    switched: np.ndarray
+
+
+def _empty_replay(K, n) -> Replay:
+    return Replay(np.zeros((K, n, 3)), np.zeros((K, n, 3)), np.zeros((K, n), np.int8), np.zeros((K, n), np.int8),
+                  np.zeros((K, n, 6)), np.zeros((K, n)), np.zeros((K, n)), np.zeros((K, n), bool))
+
+
+def replay_python(design, log: SensorLog, *, supervisor: SupervisorSettings = SupervisorSettings(),
+                  tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True) -> Replay:
+    """The Python controller (fresh Estimator + Supervisor of build_system) over ``log``."""
+    block = PythonBlock(design, supervisor=supervisor, tilt_filter=tilt_filter, compensate=compensate)
+    K, n = log.flywheel_speed.shape
+    block.reset(n)
+    rep = _empty_replay(K, n)
+    for k in range(K):
+        out = block.step(log.sample(k), log.flywheel_speed[k])
+        for name in Replay._fields:
+            getattr(rep, name)[k] = getattr(out, name)
+    return rep
+
+
+def replay_c(controller: CController, log: SensorLog) -> Replay:
+    """The C step over ``log``, each trial's sequence in one call (tiltup_run)."""
+    K, n = log.flywheel_speed.shape
+    rep = _empty_replay(K, n)
+    for i in range(n):
+        seq = np.zeros(K, controller.input_dtype)
+        seq["gyro"], seq["accel"] = log.gyro[:, i], log.accel[:, i]
+        seq["gyro_saturated"], seq["accel_saturated"] = log.gyro_saturated[:, i], log.accel_saturated[:, i]
+        seq["counts"], seq["flywheel_speed"] = log.counts[:, i], log.flywheel_speed[:, i]
+        out = controller.run(seq)
+        for name in Replay._fields:
+            getattr(rep, name)[:, i] = out[name]
+    return rep
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """C against Python over a replay."""
+    steps: int
+    max_abs_error: float          #: N m, max |u_C − u_Py| over steps, trials, motors
+    max_rel_error: float          #: max |u_C − u_Py| / |u_Py| over entries with |u_Py| > abs_floor
+    worst_excess: float           #: max (|Δu| − (rel |u_Py| + abs_floor)); ≤ 0 means within tolerance
+    mode_mismatches: int          #: steps where the modes differ
+    switch_mismatches: int        #: steps where the handover flags differ
+    first_mode_mismatch: int | None
+    x_bal_max_abs_error: np.ndarray  #: (6,) balance-state estimate differences
+    rel: float
+    abs_floor: float
+
+    @property
+    def passed(self) -> bool:
+        return self.worst_excess <= 0 and self.mode_mismatches == 0 and self.switch_mismatches == 0
+
+
+def compare(python: Replay, c: Replay, *, rel: float, abs_floor: float) -> Comparison:
+    """Commands within rel·|u_Py| + abs_floor at every step, and identical mode sequences."""
+    up, uc = python.command, c.command
+    d = np.abs(uc - up)
+    big = np.abs(up) > abs_floor
+    rel_err = float(np.max(d[big] / np.abs(up[big]))) if np.any(big) else 0.0
+    mm = np.flatnonzero(np.any(python.mode != c.mode, axis=1))
+    return Comparison(steps=up.shape[0], max_abs_error=float(d.max()), max_rel_error=rel_err,
+                      worst_excess=float(np.max(d - (rel * np.abs(up) + abs_floor))),
+                      mode_mismatches=int(mm.size), switch_mismatches=int(np.count_nonzero(python.switched != c.switched)),
+                      first_mode_mismatch=int(mm[0]) if mm.size else None,
+                      x_bal_max_abs_error=np.max(np.abs(c.x_bal - python.x_bal), axis=(0, 1)), rel=rel,
+                      abs_floor=abs_floor)
+
+
+# --- closed loop with the C controller --------------------------------------------------------
+
+class SensorTap:
+    """Estimator slot of ClosedLoop: passes each ControlSample through and records it."""
+
+    def __init__(self, steps: int):
+        self.steps = steps
+        self.log: SensorLog | None = None
+        self.k = 0
+
+    def reset(self, n: int, *, theta0=None) -> None:
+        if theta0 is not None:
+            raise SilError("SensorTap: the exported controller starts unprimed (theta from the accelerometer); "
+                           "theta0 must be None")
+        self.log = SensorLog.empty(self.steps, n)
+        self.k = 0
+
+    def step(self, sample: ControlSample) -> ControlSample:
+        lg, k = self.log, self.k
+        lg.gyro[k], lg.accel[k] = sample.gyro, sample.accel
+        lg.gyro_saturated[k], lg.accel_saturated[k] = sample.gyro_saturated, sample.accel_saturated
+        lg.counts[k] = sample.counts
+        return sample
+
+    def record_flywheel(self, flywheel_speed) -> None:
+        self.log.flywheel_speed[self.k] = flywheel_speed
+        self.k += 1
+
+
+class PythonBlock:
+    """The Python controller as one block: Estimator.step then Supervisor.step (as in ClosedLoop)."""
+
+    def __init__(self, design, *, supervisor: SupervisorSettings = SupervisorSettings(),
+                 tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True, n: int = 1):
+        from .system import build_system
+        self.design, self.kw = design, dict(supervisor=supervisor, tilt_filter=tilt_filter, compensate=compensate)
+        self._build(n)
+
+    def _build(self, n):
+        from .system import build_system
+        sysm = build_system(self.design, n=n, **self.kw)
+        self.estimator, self.supervisor, self.n = sysm.estimator, sysm.supervisor, n
+
+    def reset(self, n: int) -> None:
+        if n != self.n:
+            self._build(n)
+        self.estimator.reset(n, theta0=None)
+        self.supervisor.reset(n)
+
+    def step(self, sample: ControlSample, flywheel_speed) -> SupervisorOutput:
+        return self.supervisor.step(self.estimator.step(sample), np.asarray(flywheel_speed, float))
+
+
+class CBlock:
+    """The C controller as one block with the same protocol."""
+
+    def __init__(self, controller: CController):
+        self.c = controller
+
+    def reset(self, n: int) -> None:
+        self.c.reset(n)
+
+    def step(self, sample: ControlSample, flywheel_speed) -> SupervisorOutput:
+        o = self.c.step(self.c.inputs(sample, flywheel_speed))
+        f = np.float64
+        return SupervisorOutput(o["command"].astype(f), o["unclipped"].astype(f), o["mode"].astype(np.int8),
+                                o["status"].astype(np.int8), o["x_bal"].astype(f), o["lyapunov"].astype(f),
+                                o["level"].astype(f), o["switched"].astype(bool))
+
+
+class ControllerDispatch:
+    """Supervisor slot of ClosedLoop: trial groups → blocks; ``groups`` is [(trial indices, block)]."""
+
+    def __init__(self, groups, tap: SensorTap):
+        self.groups = [(np.asarray(idx, int), blk) for idx, blk in groups]
+        self.tap = tap
+
+    def reset(self, n: int) -> None:
+        seen = np.concatenate([idx for idx, _ in self.groups])
+        if np.sort(seen).tolist() != list(range(n)):
+            raise SilError(f"ControllerDispatch: the groups cover trials {sorted(seen.tolist())}, need 0..{n - 1} once")
+        for idx, blk in self.groups:
+            blk.reset(idx.size)
+        self.n = n
+
+    def step(self, sample: ControlSample, flywheel_speed) -> SupervisorOutput:
+        n = self.n
+        self.tap.record_flywheel(flywheel_speed)
+        out = SupervisorOutput(np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, np.int8), np.zeros(n, np.int8),
+                               np.zeros((n, 6)), np.zeros(n), np.zeros(n), np.zeros(n, bool))
+        for idx, blk in self.groups:
+            sub = ControlSample(*(np.asarray(a)[idx] for a in sample))
+            o = blk.step(sub, np.asarray(flywheel_speed)[idx])
+            for name in SupervisorOutput._fields:
+                getattr(out, name)[idx] = getattr(o, name)
+        return out
+
+
+def controller_loop(design, groups, *, n: int, loop: LoopSettings = LoopSettings(), **system_kw):
+    """ClosedLoop of ``n`` trials with the controller of each trial group replaced by its block.
+
+    Returns (loop, tap): run it with ``loop.run(x0, rngs)``; ``tap.log`` then holds every trial's
+    sensor sequence.  ``system_kw`` goes to build_system (plant model, delays, sensor errors).
+    """
+    from .system import build_system
+    base = build_system(design, n=n, loop=loop, **system_kw)
+    steps = int(round(loop.duration / design.vehicle.control_period))
+    tap = SensorTap(steps)
+    dispatch = ControllerDispatch(groups, tap)
+    cl = ClosedLoop(base.plant, tap, dispatch, loop)
+    cl.delay = base.delay
+    return cl, tap
