@@ -77,14 +77,13 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import NamedTuple, Union
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from plants.checks import InputError, as_array
-from plants.reduced import composite_inertias
 from plants.sensors import ControlSample, ImuParams, SensorRecord, imu_per_control
 from plants.state import THETA
 from plants.vehicle import load_vehicle

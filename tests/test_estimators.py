@@ -235,10 +235,10 @@ def test_wheel_speeds_and_yaw_rate_from_encoders_and_gyro(reduced_rec):
 
 def test_yaw_rate_offset_from_xz_gyro_bias_is_removed_by_the_encoders():
     ip = ImuParams.from_vehicle(V, gyro_turn_on_bias=0.02)         # 1.1 °/s per axis
-    rec = sense(still_truth(V, theta=0.0, duration=12.0), V, trial_generators(64, 3), imu_params=ip)
+    rec = sense(still_truth(V, theta=0.0, duration=6.0), V, trial_generators(64, 3), imu_params=ip)
     est = run_estimator(design_estimator(V), rec)
     raw = np.abs(rec.gyro_bias[0, :, 2])                             # Ω_g = ω_z at θ = 0: offset = b_z
-    late = rec.t > 10.0
+    late = rec.t > 4.0                                                # 5 time constants of the 0.2 Hz correction
     assert raw.max() > 0.01
     # the mean offset is gone (the sample-to-sample gyro noise, 4 mrad/s, stays)
     assert np.all(np.abs(est.yaw_rate[late].mean(axis=0)) < 0.05 * raw)
@@ -285,8 +285,8 @@ def test_compensation_removes_rotation_induced_acceleration(reduced_rec):
 def test_compensated_kalman_meets_tiltup_target_on_multibody_plant(multibody_rec):
     tr, rec = multibody_rec
     win = (tr.events["yaw_start"], tr.events["handover"])
-    kf = pitch_error(run_estimator(design_estimator(V, compensate=True), rec), rec, win)
-    acc = pitch_error(run_estimator(design_estimator(V, compensate=True), rec), rec, win, accel_only=True)
+    est = run_estimator(design_estimator(V, compensate=True), rec)
+    kf, acc = pitch_error(est, rec, win), pitch_error(est, rec, win, accel_only=True)
     assert kf.rms_deg <= 1.0, kf            # issue-6 target; measured ≈ 0.06°
     # the accelerometer alone is far off here (O accelerates, wheels slip): the gyro carries the pitch
     assert acc.rms_deg > 5.0, acc
