@@ -146,3 +146,27 @@ def test_impossible_design_exits_2_naming_the_cause(tmp_path, capsys):
     assert "\n" not in line
     assert "schedule node yaw_rate" in line and "not stabilisable" in line and "marginally stable" in line
     assert not math.isnan(om_c)
+
+
+def test_report_sections_can_be_appended(tmp_path, capsys):
+    """The hook later steps use (e.g. the MPC): a registered section's dict and lines appear."""
+    from verification import cmd_design
+
+    def extra(ctx):
+        return {"extra_section": {"K00": float(ctx.design.lqr.K[0, 0])}}, ["extra section: K[0, 0] = %.4g" % ctx.design.lqr.K[0, 0]]
+
+    small = tmp_path / "small.toml"
+    small.write_text("[schedule]\nyaw_rate = [0.0]\nflywheel_speed_factor = [1.0]\n"
+                     "[validity]\nmax_angle_deg = 4.0\nstep_deg = 2.0\nhorizon = 0.2\n"
+                     "[hold]\nduration = 0.5\nyaw_rates = [0.0]\npitch_rates = [0.0]\n")
+    saved = list(cmd_design.SECTIONS)
+    try:
+        cmd_design.register_section("extra", extra, after="lqr")
+        assert [s.name for s in cmd_design.SECTIONS][:3] == ["open_loop", "lqr", "extra"]
+        assert main(["design", "reference", "--design", str(small), "--json"]) == 0
+        data = json.loads(capsys.readouterr().out)
+        assert data["extra_section"]["K00"] == pytest.approx(data["K"][0][0])
+        assert main(["design", "reference", "--design", str(small)]) == 0
+        assert "extra section: K[0, 0]" in capsys.readouterr().out
+    finally:
+        cmd_design.SECTIONS[:] = saved

@@ -234,3 +234,25 @@ def test_saturated_lqr_holds_10deg_and_schedule_catches_handover_states(designs)
     for c in hc.cases[2:]:
         assert abs(c.final_yaw_rate) < 0.01          # yaw braked to zero
         assert c.final_distance < 0.1                # O stays put (m)
+
+
+EXAMPLES = __import__("pathlib").Path(__file__).resolve().parent.parent / "examples" / "designs"
+
+
+def test_example_design_files(designs):
+    v, dyn, d = designs["reference"]
+    # reference.toml writes the defaults out: the same gains and schedule.
+    dr = design_balance(v, load_design_settings(EXAMPLES / "reference.toml"), dynamics=dyn)
+    np.testing.assert_allclose(dr.state_max, d.state_max, rtol=1e-12)
+    np.testing.assert_allclose(dr.lqr.K, d.lqr.K, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(dr.schedule.K, d.schedule.K, rtol=1e-9, atol=1e-9)   # K entries reach 10
+    # delay1.toml: K acts on [x, u_{k-1}]; the delayed loop is stable and its x_eq buffer holds u_eq.
+    st = load_design_settings(EXAMPLES / "delay1.toml")
+    dd = design_balance(v, DesignSettings(delay_samples=st.delay_samples, yaw_rate_nodes=(-6.0, 0.0, 6.0),
+                                          flywheel_speed_factors=(1.0,)), dynamics=dyn)
+    assert dd.lqr.K.shape == (3, 9) and dd.schedule.K.shape == (3, 1, 3, 9)
+    assert dd.state_names[6:] == ("tau_wheel_left_delay1", "tau_wheel_right_delay1", "tau_flywheel_delay1")
+    lin = linearise(v, delay_samples=1)
+    ev = np.linalg.eigvals(np.asarray(lin.discrete.A) - np.asarray(lin.discrete.B) @ dd.lqr.K)
+    assert np.max(np.abs(ev)) < 1
+    np.testing.assert_allclose(dd.x_eq[6:], dd.u_eq)
