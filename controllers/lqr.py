@@ -27,7 +27,9 @@ can be lowered (k_low < 1) or raised (k_up > 1) before the closed loop loses sta
 closed-loop eigenvalues cross the stability boundary only where k L_i(e^{jωT}) = −1, i.e. at the
 phase crossovers (Im L_i = 0, Re L_i < 0), with k = −1/Re L_i.  Phase margin: the smallest angle
 |∠L_i + 180°| at a gain crossover (|L_i| = 1); delay margin: the smallest extra delay
-τ = ((∠L_i + π) mod 2π)/ω_c that rotates a gain crossover onto −1 (s).  Crossovers are bracketed
+τ = ((∠L_i + π) mod 2π)/ω_c that rotates a gain crossover onto −1 (s).  For a sampled loop the delay is
+e^{−jωτ} on L_i(e^{jωT}); at whole samples τ = dT this is exactly z^{−d}, so d < τ_max/T samples keep
+the loop stable and d > τ_max/T do not (tests/test_lqr.py checks both on the delayed closed loop).  Crossovers are bracketed
 on a dense logarithmic frequency grid and refined with Brent's method.  (control.stability_margins
 was tried first: on these 6–12-state sampled loops its polynomial method is inaccurate and its
 FRD fallback misses the crossovers near the Nyquist frequency.)

@@ -43,6 +43,9 @@ max_t |θ_nl(t) − θ_lin(t)| / θ₀ stays within a stated tolerance.  Both op
 the upright, so an open-loop comparison would measure the divergence, not the model; a
 stabilising feedback gain (e.g. the LQR) is therefore an argument.  No saturation is applied:
 this is a statement about the model, not about the torque limits.
+The nonlinear loop is integrated by RK4 with 2 substeps per control period (:func:`sampled_step`);
+4 substeps change the errors by less than 1e-8 of θ₀.  Measured with the default LQR, 5 % tolerance,
+1 s: 25° for the reference, 27° for the paper prototype (``tiltup design``).
 """
 from __future__ import annotations
 

@@ -155,6 +155,13 @@ def test_design_round_trip_and_inputs_hash(designs):
     np.testing.assert_array_equal(d2.lqr.poles, d.lqr.poles)
     assert d2.margins == d.margins
     assert d2.settings == d.settings
+    # The export recomputes the hash from the artefact's own settings: it must come back identical.
+    from controllers.design import inputs_hash
+    assert inputs_hash(v, d2.settings) == d.inputs_hash
+    st = load_design_settings(EXAMPLES / "reference.toml")
+    dr = BalanceDesign.from_dict(json.loads(design_balance(v, DesignSettings.from_dict(
+        {**st.to_dict(), "schedule": {"yaw_rate": [0.0], "flywheel_speed": [1000.0]}, "mpc": {"horizon": 5}})).to_json()))
+    assert inputs_hash(v, dr.settings) == dr.inputs_hash and dr.settings.mpc_table == {"horizon": 5}
     # The hash depends on the vehicle and the settings, and only on them.
     d3 = design_balance(v, DesignSettings(yaw_rate_nodes=(-8.0, 0.0, 8.0), flywheel_speed_factors=(1.0,)))
     assert d3.inputs_hash != d.inputs_hash
