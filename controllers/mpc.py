@@ -421,6 +421,8 @@ class MpcQp:
     Gu: np.ndarray                #: (len(b_rows), nx)
     u0_index: int
     eq_rows: np.ndarray           #: rows with l = u (dynamics), for information
+    constraint_stride: int = 1    #: the state constraints are at ``stages`` only
+    stages: np.ndarray | None = None  #: predicted steps k (1..N) with state constraints
 
     @property
     def n(self) -> int:
@@ -449,9 +451,23 @@ def _stage_weights(model, Q, R):
     return 0.5 * (Q + Q.T), 0.5 * (R + R.T)
 
 
+def constrained_stages(horizon: int, stride: int) -> np.ndarray:
+    """Predicted steps k (1..N) that carry the state constraints: k = 1, then every ``stride``-th
+    step and the last, k ∈ {1} ∪ {stride, 2 stride, …} ∪ {N}; all of them for stride = 1."""
+    k = np.arange(1, horizon + 1)
+    return k[(k == 1) | (k % stride == 0) | (k == horizon)]
+
+
 def design_mpc(model: DiscreteLinearModel, constraints: MpcConstraints, *, Q, R, horizon: int,
-               soft_penalty: float = 1e4, formulation: Formulation = Formulation.SPARSE) -> MpcQp:
-    """Build the MPC's QP (see the module docstring); terminal cost from the DARE."""
+               soft_penalty: float = 1e4, formulation: Formulation = Formulation.SPARSE,
+               constraint_stride: int = 1) -> MpcQp:
+    """Build the MPC's QP (see the module docstring); terminal cost from the DARE.
+
+    ``constraint_stride``: the state constraints (hard wheel speeds, soft tilt) are imposed at the
+    predicted steps :func:`constrained_stages` only (the torque limits at every step).  A stride
+    s > 1 removes rows — in the condensed QP those rows are dense, so this is what sets the cost of
+    an iteration — at the price of checking the smooth predicted speeds every s T instead of every T.
+    """
     if not isinstance(model, DiscreteLinearModel):
         raise MpcError(f"model: expected a DiscreteLinearModel, got {type(model).__name__}")
     if not isinstance(constraints, MpcConstraints):
@@ -463,12 +479,16 @@ def design_mpc(model: DiscreteLinearModel, constraints: MpcConstraints, *, Q, R,
         raise MpcError(f"soft_penalty = {soft_penalty!r}: must be a finite number > 0")
     if not isinstance(formulation, Formulation):
         raise MpcError(f"formulation = {formulation!r}: expected a Formulation")
+    if isinstance(constraint_stride, bool) or not isinstance(constraint_stride, (int, np.integer)) or constraint_stride < 1:
+        raise MpcError(f"constraint_stride = {constraint_stride!r}: must be an integer >= 1 (steps)")
     Qs, Rs = _stage_weights(model, Q, R)
     term = dlqr_terminal(model.A, model.B, Qs, Rs)
     build = _build_sparse if formulation is Formulation.SPARSE else _build_condensed
-    parts = build(model, constraints, Qs, Rs, term.P, int(horizon), float(soft_penalty))
+    stages = constrained_stages(int(horizon), int(constraint_stride))
+    parts = build(model, constraints, Qs, Rs, term.P, int(horizon), float(soft_penalty), stages)
     return MpcQp(model=model, constraints=constraints, Q=Qs, R=Rs, horizon=int(horizon),
-                 soft_penalty=float(soft_penalty), formulation=formulation, K=term.K, P_terminal=term.P, **parts)
+                 soft_penalty=float(soft_penalty), formulation=formulation, K=term.K, P_terminal=term.P,
+                 constraint_stride=int(constraint_stride), stages=stages, **parts)
 
 
 def _common_rows(cons, model, N):
@@ -485,7 +505,7 @@ def _common_rows(cons, model, N):
     return du_lo, du_hi, dw_lo, dw_hi, ds_lo, ds_hi
 
 
-def _build_sparse(model, cons, Q, R, PN, N, rho):
+def _build_sparse(model, cons, Q, R, PN, N, rho, stages):
     nx, nu, nb, ns = model.nx, model.nu, cons.n_bound, cons.n_soft
     A, B = model.A, model.B
     ix = lambda k: (k - 1) * nx                  # column of x̃_k, k = 1..N
@@ -521,14 +541,14 @@ def _build_sparse(model, cons, Q, R, PN, N, rho):
         At.block(row, iu(k), np.eye(nu), keep_zeros=False)
         lo.append(du_lo); hi.append(du_hi)
         row += nu
-    for k in range(1, N + 1):
+    for k in stages:
         if nb:
             At.block(row, ix(k), cons.C_bound)
             lo.append(dw_lo); hi.append(dw_hi)
             row += nb
-    for k in range(1, N + 1):
+    for k in stages:
         if ns:
-            # s_lo ≤ C_s x̃_k − ε_k ≤ s_hi, ε_k free (see the module docstring)
+            # s_lo ≤ C_s x̃_k − ε ≤ s_hi, ε free (see the module docstring)
             At.block(row, ix(k), cons.C_soft)
             At.block(row, ie, -np.eye(ns), keep_zeros=False)
             lo.append(ds_lo); hi.append(ds_hi)
@@ -560,7 +580,7 @@ def prediction_matrices(A, B, N):
     return Phi, Gam
 
 
-def _build_condensed(model, cons, Q, R, PN, N, rho):
+def _build_condensed(model, cons, Q, R, PN, N, rho, stages):
     nx, nu, nb, ns = model.nx, model.nu, cons.n_bound, cons.n_soft
     Phi, Gam = prediction_matrices(model.A, model.B, N)
     Qbar = scipy.linalg.block_diag(*([Q] * (N - 1) + [PN]))
@@ -585,23 +605,25 @@ def _build_condensed(model, cons, Q, R, PN, N, rho):
     At.block(0, 0, np.eye(nU), keep_zeros=False)
     lo.append(np.tile(du_lo, N)); hi.append(np.tile(du_hi, N)); Gl.append(np.zeros((nU, nx)))
     row += nU
+    S = len(stages)
+    sel = (stages - 1)[:, None] * nx + np.arange(nx)[None, :]       # rows of x̃_k in Φ, Γ
     if nb:
-        Cb = scipy.linalg.block_diag(*([cons.C_bound] * N))
-        # w_lo − C̄ Φ x̃_0 ≤ C̄ Γ Ũ ≤ w_hi − C̄ Φ x̃_0
-        At.block(row, 0, Cb @ Gam)
-        lo.append(np.tile(dw_lo, N)); hi.append(np.tile(dw_hi, N)); Gl.append(-Cb @ Phi)
-        row += N * nb
+        Cb = scipy.linalg.block_diag(*([cons.C_bound] * S))
+        # w_lo − C̄ Φ x̃_0 ≤ C̄ Γ Ũ ≤ w_hi − C̄ Φ x̃_0   (at the constrained steps)
+        At.block(row, 0, Cb @ Gam[sel.ravel()])
+        lo.append(np.tile(dw_lo, S)); hi.append(np.tile(dw_hi, S)); Gl.append(-Cb @ Phi[sel.ravel()])
+        row += S * nb
     if ns:
-        Cs = scipy.linalg.block_diag(*([cons.C_soft] * N))
+        Cs = scipy.linalg.block_diag(*([cons.C_soft] * S))
         # s_lo − C̄_s Φ x̃_0 ≤ C̄_s Γ Ũ − E ≤ s_hi − C̄_s Φ x̃_0
-        At.block(row, 0, Cs @ Gam)
-        At.block(row, nU, -np.tile(np.eye(ns), (N, 1)), keep_zeros=False)
-        lo.append(np.tile(ds_lo, N)); hi.append(np.tile(ds_hi, N)); Gl.append(-Cs @ Phi)
-        row += N * ns
+        At.block(row, 0, Cs @ Gam[sel.ravel()])
+        At.block(row, nU, -np.tile(np.eye(ns), (S, 1)), keep_zeros=False)
+        lo.append(np.tile(ds_lo, S)); hi.append(np.tile(ds_hi, S)); Gl.append(-Cs @ Phi[sel.ravel()])
+        row += S * ns
     Aqp = At.csc((row, n))
     Gl = np.vstack(Gl)
     # Rows that move with x̃_0, by structure (not by value, so a new operating point keeps them).
-    rows = np.arange(nU, nU + N * nb + N * ns)
+    rows = np.arange(nU, nU + S * nb + S * ns)
     return dict(P=P, A=Aqp, q0=np.zeros(n), l0=np.concatenate(lo), u0=np.concatenate(hi),
                 q_rows=np.arange(nU), Gq=Gq, Hq=Hq, b_rows=rows, Gl=Gl[rows], Gu=Gl[rows].copy(),
                 u0_index=0, eq_rows=np.zeros(0, int))
@@ -661,12 +683,15 @@ def _stage_blocks(qp: MpcQp):
     """(start, width) of every per-stage block of z and of the constraint rows (N stages each)."""
     m, c, N = qp.model, qp.constraints, qp.horizon
     nx, nu, nb, ns = m.nx, m.nu, c.n_bound, c.n_soft
+    S = N if qp.stages is None else len(qp.stages)
+    # the state-constraint rows shift by one stage only if every step carries them (stride 1);
+    # otherwise their duals are kept as they are
     if qp.formulation is Formulation.SPARSE:
         zb = [(0, nx), (N * nx, nu)]
-        yb = [(0, nx), (N * nx, nu), (N * (nx + nu), nb), (N * (nx + nu + nb), ns)]
+        yb = [(0, nx), (N * nx, nu)] + ([(N * (nx + nu), nb), (N * (nx + nu) + S * nb, ns)] if S == N else [])
     else:
         zb = [(0, nu)]
-        yb = [(0, nu), (N * nu, nb), (N * (nu + nb), ns)]
+        yb = [(0, nu)] + ([(N * nu, nb), (N * nu + S * nb, ns)] if S == N else [])
     return [b for b in zb if b[1]], [b for b in yb if b[1]]
 
 
@@ -734,6 +759,7 @@ class MpcSettings:
     soft_tilt_deg: float = 10.0                        #: deg, soft bound on |tilt|
     soft_penalty: float = 1e4                          #: cost per rad² of tilt-bound violation
     wheel_speed_fraction: float = 0.95                 #: hard wheel-speed bound, fraction of motors.wheel.speed_limit
+    constraint_stride: int = 3                         #: steps between predicted state constraints (design_mpc); measured
     formulation: Formulation = Formulation.CONDENSED    #: chosen by measurement (README "MPC")
     warm_start: WarmStart = WarmStart.SHIFTED          #: chosen by measurement (README "MPC")
     accept_inaccurate: bool = False                    #: use OSQP_SOLVED_INACCURATE solutions
@@ -744,6 +770,9 @@ class MpcSettings:
         src = self.source
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             _fail(src, "mpc.horizon", self.horizon, "must be an integer >= 1 (steps)")
+        if (isinstance(self.constraint_stride, bool) or not isinstance(self.constraint_stride, int)
+                or not 1 <= self.constraint_stride <= self.horizon):
+            _fail(src, "mpc.constraint_stride", self.constraint_stride, "must be an integer in [1, horizon] (steps)")
         for name in ("Q", "R", "bryson_state_max", "bryson_input_max"):
             v = getattr(self, name)
             if v is not None:
@@ -797,7 +826,8 @@ class MpcSettings:
         if not isinstance(table, Mapping):
             _fail(src, "mpc", table, "must be a table")
         known = {"horizon", "Q", "R", "bryson_state_max", "bryson_input_max", "soft_tilt_deg",
-                 "soft_penalty", "wheel_speed_fraction", "formulation", "warm_start", "accept_inaccurate", "osqp"}
+                 "soft_penalty", "wheel_speed_fraction", "constraint_stride", "formulation", "warm_start",
+                 "accept_inaccurate", "osqp"}
         for k in table:
             if k not in known:
                 _fail(src, f"mpc.{k}", table[k], f"unknown key (expected one of {', '.join(sorted(known))})")
@@ -825,7 +855,7 @@ class MpcSettings:
                 _fail(src, "mpc.warm_start", v, f"must be one of {', '.join(sorted(names))}")
             kw["warm_start"] = names[v]
         for name in ("horizon", "bryson_state_max", "bryson_input_max", "soft_tilt_deg", "soft_penalty",
-                     "wheel_speed_fraction", "accept_inaccurate", "osqp"):
+                     "wheel_speed_fraction", "constraint_stride", "accept_inaccurate", "osqp"):
             if name in table:
                 kw[name] = table[name]
         return cls(source=src, **kw)
@@ -906,6 +936,27 @@ def _osqp_setup(qp: MpcQp, q, l, u, settings: Mapping) -> osqp.OSQP:
     return solver
 
 
+_INFTY = float(osqp.constant("OSQP_INFTY"))
+
+
+def _as_slice(rows: np.ndarray):
+    """A slice for a contiguous ascending index array (cheaper indexing), else the array."""
+    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+        return slice(int(rows[0]), int(rows[0]) + rows.size)
+    return rows
+
+
+class _Result:
+    """The last solve of a compiled OSQP solver, with the fields of osqp's results namespace that
+    :func:`_finish` reads (x and y are copied out by OSQP on access)."""
+    __slots__ = ("x", "y", "info")
+
+    def __init__(self, ext):
+        self.info = ext.info
+        self.x = ext.solution.x
+        self.y = ext.solution.y
+
+
 def _finish(qp: MpcQp, x, res, accepted, *, solve_time=None) -> MpcStep:
     c = qp.constraints
     status = SolverStatus(res.info.status_val)
@@ -915,7 +966,7 @@ def _finish(qp: MpcQp, x, res, accepted, *, solve_time=None) -> MpcStep:
     if ok:
         i0 = qp.u0_index
         u_mpc = qp.model.u_eq + z[i0:i0 + qp.model.nu]
-        u = np.clip(u_mpc, c.u_min, c.u_max)
+        u = np.minimum(np.maximum(u_mpc, c.u_min), c.u_max)
         return MpcStep(u=u, status=status, fallback=False, iterations=it, solve_time=t,
                        objective=float(res.info.obj_val), clip=float(np.max(np.abs(u - u_mpc))), z=z, y=res.y)
     u = saturated_lqr(x, qp.K, qp.model.x_eq, qp.model.u_eq, c.u_min, c.u_max)
@@ -962,11 +1013,22 @@ class LinearMpc:
         self.qp = qp
         q, l, u = qp_vectors(qp, qp.model.x_eq)
         self._solver = _osqp_setup(qp, q, l, u, self._settings)
+        self._ext = self._solver._solver
         self._q = q
-        self._l = l.copy()
-        self._u = u.copy()
         self._has_ref = False
+        self._index(qp)
+        self._l = self._l0.copy()
+        self._u = self._u0.copy()
         self.reset()
+
+    def _index(self, qp: MpcQp):
+        """Per-QP constants of the step: bounds within ±OSQP_INFTY, and slices for contiguous rows."""
+        self._l0 = np.clip(qp.l0, -_INFTY, _INFTY)
+        self._u0 = np.clip(qp.u0, -_INFTY, _INFTY)
+        self._b_rows = _as_slice(qp.b_rows)
+        self._q_rows = _as_slice(qp.q_rows)
+        self._q_moves = bool(qp.q_rows.size)
+        self._y0 = np.zeros(qp.m)
 
     # -- construction from a design file --------------------------------------------------
     @classmethod
@@ -984,7 +1046,7 @@ class LinearMpc:
         umax = np.minimum(np.abs(cons.u_min - model.u_eq), np.abs(cons.u_max - model.u_eq))
         Q, R = settings.weights(model.nx, model.nu, input_max=umax)
         qp = design_mpc(model, cons, Q=Q, R=R, horizon=settings.horizon, soft_penalty=settings.soft_penalty,
-                        formulation=settings.formulation)
+                        formulation=settings.formulation, constraint_stride=settings.constraint_stride)
         return cls(qp, osqp_settings=settings.osqp_settings(), accept_inaccurate=settings.accept_inaccurate,
                    warm_start=settings.warm_start)
 
@@ -1005,7 +1067,7 @@ class LinearMpc:
         n_delay = model.nx - len(BALANCE_NAMES) if model.state_names[:len(BALANCE_NAMES)] == BALANCE_NAMES else 0
         Q, R = settings.weights(model.nx, model.nu, input_max=umax, n_unweighted=n_delay)
         qp = design_mpc(model, cons, Q=Q, R=R, horizon=settings.horizon, soft_penalty=settings.soft_penalty,
-                        formulation=settings.formulation)
+                        formulation=settings.formulation, constraint_stride=settings.constraint_stride)
         return cls(qp, osqp_settings=settings.osqp_settings(), accept_inaccurate=settings.accept_inaccurate,
                    warm_start=settings.warm_start)
 
@@ -1048,31 +1110,35 @@ class LinearMpc:
             raise MpcError("x: contains NaN or inf")
         dx = x - qp.model.x_eq
         l, u = self._l, self._u
-        # l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0 (only the rows that depend on x̃_0)
-        l[qp.b_rows] = qp.l0[qp.b_rows] + qp.Gl @ dx
-        u[qp.b_rows] = qp.u0[qp.b_rows] + qp.Gu @ dx
-        upd = {"l": l, "u": u}
-        if qp.q_rows.size or x_ref is not None or self._has_ref:
+        bs = self._b_rows
+        # l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0 (only the rows that depend on x̃_0), within ±OSQP_INFTY
+        # (np.maximum/np.minimum: np.clip costs ~10x more per call on these short vectors)
+        l[bs] = np.maximum(self._l0[bs] + qp.Gl @ dx, -_INFTY)
+        u[bs] = np.minimum(self._u0[bs] + qp.Gu @ dx, _INFTY)
+        q = None
+        if self._q_moves or x_ref is not None or self._has_ref:
             q = self._q
             q[:] = qp.q0
             # q = q0 + Gq x̃_0 + Hq r̄
-            if qp.q_rows.size:
-                q[qp.q_rows] += qp.Gq @ dx
+            if self._q_moves:
+                q[self._q_rows] += qp.Gq @ dx
             r = _reference_stack(qp, x_ref)
             if r is not None:
                 q += qp.Hq @ r
             self._has_ref = r is not None
-            upd["q"] = q
+        ext = self._ext
         try:
-            self._solver.update(**upd)
+            # OSQP's compiled solver object (what osqp.OSQP.update/solve call): the Python wrapper
+            # around it re-clips the bounds and builds a results namespace every call (~15 µs a step).
+            ext.update_data_vec(q=q, l=l, u=u)
             if self._cold:
                 # After a reset or a fallback: start from the (feasible for the dynamics) LQR rollout.
-                self._solver.warm_start(x=lqr_warm_start(qp, x), y=np.zeros(qp.m))
+                ext.warm_start(lqr_warm_start(qp, x), self._y0)
                 self._cold = False
-        except (osqp.OSQPException, ValueError) as exc:
+        except (osqp.OSQPException, ValueError, TypeError) as exc:
             return self._record(x, None, f"OSQP update failed: {exc!r}")
-        res = self._solver.solve(raise_error=False)
-        out = self._record(x, res, None)
+        ext.solve()
+        out = self._record(x, _Result(ext), None)
         if not out.fallback and self.warm_start is WarmStart.SHIFTED:
             self._shift(out.z, out.y)
         return out
@@ -1091,7 +1157,7 @@ class LinearMpc:
             uN = -qp.K @ xN
             zn[N * nx + (N - 1) * nu:N * (nx + nu)] = uN
             zn[(N - 1) * nx:N * nx] = m.A @ xN + m.B @ uN
-        self._solver.warm_start(x=zn, y=yn)
+        self._ext.warm_start(zn, yn)
 
     def _record(self, x, res, error) -> MpcStep:
         qp = self.qp
@@ -1140,7 +1206,8 @@ class LinearMpc:
         if (model.nx, model.nu) != (old.model.nx, old.model.nu):
             raise MpcError(f"model: expected nx = {old.model.nx}, nu = {old.model.nu}; got {model.nx}, {model.nu}")
         new = design_mpc(model, old.constraints, Q=old.Q, R=old.R, horizon=old.horizon,
-                         soft_penalty=old.soft_penalty, formulation=old.formulation)
+                         soft_penalty=old.soft_penalty, formulation=old.formulation,
+                         constraint_stride=old.constraint_stride)
         for name in ("P", "A"):
             a, b = getattr(old, name), getattr(new, name)
             if not (np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)):
@@ -1149,5 +1216,6 @@ class LinearMpc:
             raise RuntimeError("x0-dependent rows changed on an operating-point update")
         self._solver.update(Px=new.P.data, Ax=new.A.data)
         self.qp = new
-        self._l[:] = new.l0
-        self._u[:] = new.u0
+        self._index(new)
+        self._l[:] = self._l0
+        self._u[:] = self._u0
