@@ -425,13 +425,17 @@ def rhs_general(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, 
 
 def update_stick(stick, aux: Aux, mu, stick_velocity):
     """New stick flags after a step: slip when the demand leaves the friction cone, re-stick when slow."""
-    N = np.maximum(aux.normal, 0.0)
-    demand = np.sqrt(aux.ground[:, [0, 1]] ** 2 + aux.ground[:, [2, 3]] ** 2)
-    cone = mu[:, None] * N
+    # cone = μ max(N, 0);  demand² = λ_x² + λ_y² per wheel (ground columns xL, xR, yL, yR)
+    cone = np.asarray(mu)[:, None] * np.maximum(aux.normal, 0.0)
+    g = aux.ground
+    demand2 = g[:, 0:2] * g[:, 0:2] + g[:, 2:4] * g[:, 2:4]
+    keep = demand2 <= np.square(cone * (1 + 1e-9))
+    if stick.all() and keep.all():
+        return keep               # every wheel rolls and stays inside its cone (the usual case)
     # Re-sticking is tentative: if the stick force then leaves the cone the wheel slips again next
     # step.  Without friction (μN = 0) a wheel can never stick.
     slow = (np.sqrt(np.sum(aux.slip**2, axis=2)) < stick_velocity) & (cone > 0)
-    return np.where(stick, demand <= cone * (1 + 1e-9), slow)
+    return np.where(stick, keep, slow)
 
 
 def rk4_step(x, tau_cmd, stick, model: PlantModel, dt, hold=None, mu_override=None):
@@ -622,12 +626,12 @@ def _sub(a, b):
     return -b if _is_zero(a) else a - b
 
 
-def solve_spd3(A, b):
+def solve_spd3(A, b, out=None):
     """Solve A x = b for a symmetric positive definite 3×3 A by an unrolled LDLᵀ factorisation.
 
     ``A`` is the lower triangle, row-major: (a00, a10, a11, a20, a21, a22); ``b`` a list of 3.
-    Entries may be numpy arrays (elementwise over trials), floats or CasADi symbols.  No pivoting
-    is needed for SPD matrices (the reduced rolling mass matrix is one: M is, T has full rank, and
+    Entries may be numpy arrays (elementwise over trials), floats or CasADi symbols; ``out``: three
+    numpy arrays that receive x (saves copies on the fast path).  No pivoting is needed for SPD matrices (the reduced rolling mass matrix is one: M is, T has full rank, and
     a Schur complement of an SPD matrix is SPD).
     """
     a00, a10, a11, a20, a21, a22 = A
@@ -643,13 +647,18 @@ def solve_spd3(A, b):
     # L y = b,  then  D Lᵀ x = y
     y1 = b[1] - L10 * b[0]
     y2 = b[2] - L20 * b[0] - L21 * y1
-    x2 = y2 * i2
-    x1 = y1 * i1 - L21 * x2
-    x0 = b[0] * i0 - L10 * x1 - L20 * x2
+    if out is None:
+        x2 = y2 * i2
+        x1 = y1 * i1 - L21 * x2
+        return [b[0] * i0 - L10 * x1 - L20 * x2, x1, x2]
+    x0, x1, x2 = out
+    np.multiply(y2, i2, out=x2)
+    np.subtract(y1 * i1, L21 * x2, out=x1)
+    np.subtract(b[0] * i0 - L10 * x1, L20 * x2, out=x0)
     return [x0, x1, x2]
 
 
-def rolling_core(st, ct, speeds, tau, k, Q=None, need_contact=True):
+def rolling_core(st, ct, speeds, tau, k, Q=None, need_contact=True, out=None):
     """Rolling accelerations and contact forces (generic over backends: only arithmetic).
 
     ``st``, ``ct``: sin θ, cos θ; ``speeds``: the 7 speeds of plants/state.py (v, v_lat, Ω, θ̇, ω_f,
@@ -665,7 +674,7 @@ def rolling_core(st, ct, speeds, tau, k, Q=None, need_contact=True):
         hq = dyn.rolling_hull_terms(st, ct, *Q, k)
         g = [a + b for a, b in zip(g, hq)]
     # (v̇, Ω̇, θ̈) from the 3×3 Schur complement; then ω̇_f and the dependent accelerations.
-    nd = solve_spd3(terms[3:], g)
+    nd = solve_spd3(terms[3:], g, out)
     dep = dyn.rolling_dependent(st, ct, *speeds, *tau, *nd, k)
     wf = dep[3] if Q is None else dep[3] + hq[3]
     udot = [nd[0], dep[0], nd[1], nd[2], wf, dep[1], dep[2]]
@@ -712,8 +721,11 @@ class _MotorLimits:
 def _rolling_eval(xt, motors: _MotorLimits, model: PlantModel, need_aux: bool):
     """ẋ (13, n) of the transposed state xt (13, n), and the Aux parts as rows if ``need_aux``."""
     n = xt.shape[1]
+    # ψ and θ are adjacent rows: one sin and one cos call for both.
+    sines, cosines = np.sin(xt[S.YAW:S.THETA + 1]), np.cos(xt[S.YAW:S.THETA + 1])
+    sp, st = sines
+    cp, ct = cosines
     th = xt[S.THETA]
-    st, ct = np.sin(th), np.cos(th)
     tau = motors.applied(xt)
     speeds = (xt[S.V], xt[S.VLAT], xt[S.YAW_RATE], xt[S.THETA_DOT], xt[S.FW_SPEED], xt[S.WL_SPEED], xt[S.WR_SPEED])
     Q = None
@@ -736,18 +748,20 @@ def _rolling_eval(xt, motors: _MotorLimits, model: PlantModel, need_aux: bool):
                 Q = tuple(Qt)
                 hullN = np.zeros(n)
                 hullN[idx] = Ni
-    udot, contact = rolling_core(st, ct, speeds, tau, model.kappa, Q, need_aux)
     out = np.empty((S.NX, n))
-    psi = xt[S.YAW]
-    cp, sp = np.cos(psi), np.sin(psi)
+    # v̇, Ω̇, θ̈ are written straight into their rows of ẋ by the solve.
+    udot, contact = rolling_core(st, ct, speeds, tau, model.kappa, Q, need_aux,
+                                 out=(out[S.V], out[S.YAW_RATE], out[S.THETA_DOT]))
     v, vl = speeds[0], speeds[1]
     # Ẋ = v cψ − v_lat sψ,  Ẏ = v sψ + v_lat cψ; the angles' rates are speeds of the state.
-    out[S.X] = v * cp - vl * sp
-    out[S.Y] = v * sp + vl * cp
+    np.multiply(v, cp, out=out[S.X])
+    out[S.X] -= vl * sp
+    np.multiply(v, sp, out=out[S.Y])
+    out[S.Y] += vl * cp
     out[S.YAW:S.THETA + 1] = xt[S.YAW_RATE:S.THETA_DOT + 1]
     out[S.WL_ANG:S.WR_ANG + 1] = xt[S.WL_SPEED:S.WR_SPEED + 1]
-    for i, e in enumerate(udot):
-        out[S.V + i] = e
+    out[S.VLAT] = udot[1]
+    out[S.FW_SPEED:] = udot[4:]
     if not need_aux:
         return out, None
     return out, (contact, tau, hullN)
