@@ -9,25 +9,34 @@ import contextlib
 import io
 import json
 import math
+import tomllib
 
 import numpy as np
 import pytest
 
-from controllers.design import BalanceDesign, design_balance, load_design_settings
+from controllers.design import BalanceDesign, DesignSettings, inputs_hash, load_design_settings
 from controllers.lqr import bryson_weights, lqr_design
-from plants.linearise import linearise
+from plants.linearise import linearise, operating_point
+from plants.vehicle import load_vehicle
 from verification.cli import main
 
 KEYS = ("open_loop_poles", "closed_loop_poles", "K", "state_names", "input_names", "margins", "validity_angle_deg")
 
 
+# Default weights and checks on a coarser grid (the full default grid is checked in test_schedule.py,
+# and end to end by the slow test below).
+SMALL_GRID = "[schedule]\nyaw_rate = [-8.0, -6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0, 8.0]\nflywheel_speed_factor = [0.5, 1.0, 1.2]\n"
+
+
 @pytest.fixture(scope="module")
 def reference_run(tmp_path_factory):
-    """The full default design of the reference, once: (exit code, stdout, out dir)."""
+    """The reference with default weights and checks on SMALL_GRID, once: (exit code, stdout, out dir)."""
     out = tmp_path_factory.mktemp("design_out")
+    grid = out.parent / "small_grid.toml"
+    grid.write_text(SMALL_GRID)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["design", "reference", "--json", "--out", str(out)])
+        rc = main(["design", "reference", "--design", str(grid), "--json", "--out", str(out)])
     return rc, buf.getvalue(), out
 
 
@@ -58,7 +67,19 @@ def test_json_keys_and_values(reference_run):
     assert data["validity_angle_deg"] == 25.0
     assert data["hold"]["nominal_held"] and data["hold"]["catch_held"]
     assert data["schedule"]["midpoints_unstable_elsewhere"] == 0
+    assert data["schedule"]["nodes"] == 27
     assert data["checks_passed"] is True
+
+
+@pytest.mark.slow
+def test_full_default_design_end_to_end(capsys):
+    """``tiltup design reference`` exactly as documented (default grid 33 × 8)."""
+    assert main(["design", "reference", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    s = data["schedule"]
+    assert s["nodes"] == 264 and s["midpoints"] == 711
+    assert s["midpoints_unstable_elsewhere"] == 0 and s["midpoints_stable"] >= 680
+    assert data["validity_angle_deg"] == 25.0 and data["checks_passed"] is True
 
 
 def test_out_writes_the_artefact_atomically(reference_run):
@@ -68,10 +89,16 @@ def test_out_writes_the_artefact_atomically(reference_run):
     art = json.loads((out / "design.json").read_text())
     assert art["report"] == json.loads(text)
     d = BalanceDesign.from_dict(art)
-    ref = design_balance("reference")
-    assert d.inputs_hash == ref.inputs_hash
-    np.testing.assert_allclose(d.lqr.K, ref.lqr.K, rtol=1e-12)
-    np.testing.assert_allclose(d.schedule.S, ref.schedule.S, rtol=1e-12)
+    art.pop("report")
+    assert d.to_dict() == art
+    assert d.inputs_hash == inputs_hash(load_vehicle("reference"), DesignSettings.from_dict(tomllib.loads(SMALL_GRID)))
+    # The artefact's nodes are independent LQRs at those points (S for the handover set included).
+    W = bryson_weights(d.state_max, d.input_max)
+    for i, j in ((6, 1), (1, 2)):
+        lin = linearise("reference", operating_point("reference", d.schedule.yaw_rate[i], d.schedule.flywheel_speed[j]))
+        res = lqr_design(lin.discrete, W.Q, W.R)
+        np.testing.assert_allclose(d.schedule.K[i, j], res.K, rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(d.schedule.S[i, j], res.S, rtol=1e-8)
 
 
 def test_text_output_has_units(capsys, tmp_path):

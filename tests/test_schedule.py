@@ -118,7 +118,7 @@ def test_interpolated_gains_stabilise_midpoints_except_where_base_uncontrollable
         assert np.max(mc.growth) < 1.0
 
 
-def test_on_the_uncontrollable_curve_no_lqr_exists():
+def test_on_the_uncontrollable_curve_no_lqr_exists(designs):
     """Where base_controllability = 0 the PBH rank at λ = 1 (z) drops: the design fails, naming the mode."""
     v = load_vehicle("reference")
     dyn = balance_dynamics(v)
@@ -131,7 +131,7 @@ def test_on_the_uncontrollable_curve_no_lqr_exists():
     om_c = brentq(c, 2.0, 3.5, xtol=1e-13)
     assert 2.5 < om_c < 2.8
     lin = linearise(v, operating_point(v, om_c, nom, dynamics=dyn), dynamics=dyn)
-    d = design_balance(v, dynamics=dyn)
+    d = designs["reference"][2]
     W = bryson_weights(d.state_max, d.input_max)
     with pytest.raises(DesignError, match=r"not stabilisable: the mode at z = \+1.*marginally stable"):
         lqr_design(lin.discrete, W.Q, W.R)
@@ -248,11 +248,21 @@ EXAMPLES = __import__("pathlib").Path(__file__).resolve().parent.parent / "examp
 
 def test_example_design_files(designs):
     v, dyn, d = designs["reference"]
-    # reference.toml writes the defaults out: the same gains and schedule.
-    dr = design_balance(v, load_design_settings(EXAMPLES / "reference.toml"), dynamics=dyn)
-    np.testing.assert_allclose(dr.state_max, d.state_max, rtol=1e-12)
-    np.testing.assert_allclose(dr.lqr.K, d.lqr.K, rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(dr.schedule.K, d.schedule.K, rtol=1e-9, atol=1e-9)   # K entries reach 10
+    # reference.toml writes the defaults out: the same grid, checks and weights, hence the same gains.
+    st = load_design_settings(EXAMPLES / "reference.toml")
+    default = DesignSettings()
+    assert st.yaw_rate_nodes == default.yaw_rate_nodes
+    np.testing.assert_allclose(st.flywheel_nodes(v), d.schedule.flywheel_speed, rtol=1e-12)
+    for k in ("method", "delay_samples", "validity_tolerance", "validity_max_angle_deg", "validity_step_deg",
+              "validity_horizon", "hold_angle_deg", "hold_duration", "hold_yaw_rates", "hold_pitch_rates",
+              "hold_brake_rate", "hold_settle_deg"):
+        assert getattr(st, k) == getattr(default, k), k
+    lam = float(np.max(np.asarray(d.open_loop_poles).real))
+    np.testing.assert_allclose(st.resolved_state_max(v, lam), d.state_max, rtol=1e-12)
+    np.testing.assert_allclose(st.resolved_input_max(v), d.input_max, rtol=1e-12)
+    small = DesignSettings.from_dict({**st.to_dict(), "schedule": {"yaw_rate": [0.0], "flywheel_speed_factor": [1.0]}})
+    dr = design_balance(v, small, dynamics=dyn)
+    np.testing.assert_allclose(dr.lqr.K, d.lqr.K, rtol=1e-10, atol=1e-12)
     # delay1.toml: K acts on [x, u_{k-1}]; the delayed loop is stable and its x_eq buffer holds u_eq.
     st = load_design_settings(EXAMPLES / "delay1.toml")
     dd = design_balance(v, DesignSettings(delay_samples=st.delay_samples, yaw_rate_nodes=(-6.0, 0.0, 6.0),
