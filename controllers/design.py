@@ -68,7 +68,7 @@ from plants.state import INPUT_NAMES, INPUT_UNITS
 from plants.vehicle import Vehicle, load_vehicle, to_dict as vehicle_to_dict
 from .lqr import (SIGN_CONVENTION, DesignError, InputMargins, LqrMethod, LqrResult, bryson_weights, loop_margins,
                   lqr_design)
-from .schedule import GainSchedule, design_schedule
+from .schedule import GainSchedule, design_schedule_grid
 
 __all__ = ["DesignSettings", "DesignFileError", "load_design_settings", "BalanceDesign", "design_balance",
            "HoldCase", "HoldCheck", "hold_cases", "hold_check", "validity_check",
@@ -490,8 +490,8 @@ def design_balance(vehicle, settings: DesignSettings | None = None, *,
         raise DesignError(f"{v.name}: nominal design (yaw_rate = 0 rad/s, flywheel_speed = {nom:.6g} rad/s): {exc}") \
             from None
     margins = loop_margins(sys, res.K)
-    schedule = design_schedule(v, st.yaw_rate_nodes, st.flywheel_nodes(v), state_max=xm, input_max=um,
-                               discrete=discrete, delay_samples=d, available=available, dynamics=dyn)
+    schedule = design_schedule_grid(v, st.yaw_rate_nodes, st.flywheel_nodes(v), state_max=xm, input_max=um,
+                                    discrete=discrete, delay_samples=d, available=available, dynamics=dyn)
     x_eq = np.concatenate([lin.x_eq, np.tile(lin.u_eq, d)])
     return BalanceDesign(vehicle=v.name, dt=v.control_period, method=st.method, delay_samples=d,
                          state_names=delayed_state_names(d), state_units=delayed_state_units(d),

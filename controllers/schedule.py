@@ -47,7 +47,7 @@ from plants.linearise import (BalanceDynamics, balance_dynamics, delayed_state_n
 from plants.state import INPUT_NAMES
 from .lqr import DesignError, LqrResult, bryson_weights, lqr_design
 
-__all__ = ["GainSchedule", "design_schedule", "bilinear_weights", "schedule_stability", "base_controllability",
+__all__ = ["GainSchedule", "design_schedule", "design_schedule_grid", "bilinear_weights", "schedule_stability", "base_controllability",
            "MidpointCheck", "midpoint_check"]
 
 
@@ -184,7 +184,23 @@ class GainSchedule:
             raise InputError(f"schedule: malformed ({exc})") from None
 
 
-def design_schedule(vehicle, yaw_rate_nodes, flywheel_speed_nodes, *, state_max, input_max,
+def design_schedule(vehicle, settings=None, *, dynamics: BalanceDynamics | None = None) -> GainSchedule:
+    """The schedule of a design file's settings (controllers.design.DesignSettings; None: the defaults):
+    its grid, Bryson weights (defaults from the vehicle's limits), method and delay.  See
+    :func:`design_schedule_grid` for the explicit form."""
+    from .design import DesignSettings, default_input_max
+    from .lqr import LqrMethod
+    dyn = dynamics if dynamics is not None else balance_dynamics(vehicle)
+    v = dyn.vehicle
+    st = DesignSettings() if settings is None else settings
+    if not isinstance(st, DesignSettings):
+        raise InputError(f"settings: expected DesignSettings, got {type(st).__name__}")
+    return design_schedule_grid(v, st.yaw_rate_nodes, st.flywheel_nodes(v), state_max=st.resolved_state_max(v),
+                                input_max=st.resolved_input_max(v), discrete=st.method is LqrMethod.DISCRETE,
+                                delay_samples=st.delay_samples, available=default_input_max(v) > 0, dynamics=dyn)
+
+
+def design_schedule_grid(vehicle, yaw_rate_nodes, flywheel_speed_nodes, *, state_max, input_max,
                     discrete: bool = True, delay_samples: int = 0, available=None,
                     dynamics: BalanceDynamics | None = None) -> GainSchedule:
     """LQR at every node of the grid, Bryson weights Q = diag(1/state_max²), R = diag(1/input_max²).

@@ -23,7 +23,8 @@ from scipy.optimize import brentq
 from controllers.design import (BalanceDesign, DesignFileError, DesignSettings, design_balance, hold_check,
                                 load_design_settings)
 from controllers.lqr import DesignError, bryson_weights, lqr_design
-from controllers.schedule import (GainSchedule, base_controllability, design_schedule, midpoint_check,
+from controllers.schedule import (GainSchedule, base_controllability, design_schedule, design_schedule_grid,
+                                  midpoint_check,
                                   schedule_stability)
 from plants.linearise import balance_dynamics, linearise, operating_point
 from plants.reduced import SWITCH_ANGLE
@@ -137,7 +138,7 @@ def test_on_the_uncontrollable_curve_no_lqr_exists(designs):
         lqr_design(lin.discrete, W.Q, W.R)
     # A schedule with a node on the curve fails and names the node.
     with pytest.raises(DesignError, match=rf"schedule node yaw_rate = {om_c:.6g} rad/s"):
-        design_schedule(v, [om_c], [nom], state_max=d.state_max, input_max=d.input_max, dynamics=dyn)
+        design_schedule_grid(v, [om_c], [nom], state_max=d.state_max, input_max=d.input_max, dynamics=dyn)
     # Just off it the LQR exists; its slowest pole is slow and the base gain changes sign across it.
     Ks = []
     for om in (om_c - 0.05, om_c + 0.05):
@@ -263,6 +264,9 @@ def test_example_design_files(designs):
     small = DesignSettings.from_dict({**st.to_dict(), "schedule": {"yaw_rate": [0.0], "flywheel_speed_factor": [1.0]}})
     dr = design_balance(v, small, dynamics=dyn)
     np.testing.assert_allclose(dr.lqr.K, d.lqr.K, rtol=1e-10, atol=1e-12)
+    # design_schedule(vehicle, settings) is the design's schedule.
+    sch = design_schedule(v, small, dynamics=dyn)
+    assert np.array_equal(sch.K, dr.schedule.K) and np.array_equal(sch.S, dr.schedule.S)
     # delay1.toml: K acts on [x, u_{k-1}]; the delayed loop is stable and its x_eq buffer holds u_eq.
     st = load_design_settings(EXAMPLES / "delay1.toml")
     dd = design_balance(v, DesignSettings(delay_samples=st.delay_samples, yaw_rate_nodes=(-6.0, 0.0, 6.0),

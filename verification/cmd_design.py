@@ -55,7 +55,7 @@ def _pairs(z):
     return [[float(x.real), float(x.imag)] for x in z]
 
 
-def _c(z, unit="rad/s"):
+def _c(z):
     z = complex(z)
     if abs(z.imag) < 1e-9 * max(1.0, abs(z)):
         return f"{z.real:+.4g}"
