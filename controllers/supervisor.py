@@ -9,7 +9,8 @@ the supervisor cannot chatter::
     SPIN_UP  → TILT_UP   ω_f ≥ spin_up_fraction · ω_f,nom  and  |θ̂̇| < rest_rate
     TILT_UP  → BALANCE   handover guard (below)
     TILT_UP  → FALLEN    no handover within tilt_timeout_s
-    BALANCE  → FALLEN    |θ̂| > fall_angle
+    BALANCE  → FALLEN    |θ̂| > fall_angle, or |Ω̂| > runaway_yaw_rate (the wheels have lost
+                         their grip and the body spins as a top: control is lost)
     FALLEN   → LYING     |θ̂| > lying_angle and |θ̂̇| < rest_rate for rest_dwell_s
 
 Handover guard (:class:`HandoverRule`):
@@ -20,7 +21,8 @@ Handover guard (:class:`HandoverRule`):
 
 Commands per mode: LYING zero; SPIN_UP the flywheel speed servo at its torque limit, wheels damp
 O's drift; TILT_UP the tilt-up law (controllers/tiltup.py); BALANCE the balance controller
-(controllers/balance.py); FALLEN wheels off, flywheel speed held.
+(controllers/balance.py); FALLEN brakes the yaw with the differential wheel torque (a body spinning
+fast enough stays up as a gyroscopic top; braking lets it lie down) and holds the flywheel speed.
 
 Bumpless transfer into BALANCE: the balance controller's reference starts at the current state,
 and for ``blend_s`` the command is blended from the outgoing law's, u = (1 − λ) u_tilt + λ u_bal with
@@ -74,6 +76,7 @@ class SupervisorSettings:
     rest_rate: float = 0.2                       #: rad/s, |θ̂̇| below this counts as at rest
     fall_angle: float = math.radians(30.0)       #: rad, BALANCE → FALLEN beyond this
     lying_angle: float = math.radians(60.0)      #: rad, FALLEN → LYING beyond this (at rest)
+    runaway_yaw_rate: float = 12.0               #: rad/s, BALANCE → FALLEN beyond this yaw rate
     dwell_s: float = 0.5                         #: s, minimum time in a mode before a guard may fire
     rest_dwell_s: float = 0.5                    #: s, at rest this long before FALLEN → LYING
     tilt_timeout_s: float = 8.0                  #: s, TILT_UP without a handover → FALLEN
@@ -86,7 +89,7 @@ class SupervisorSettings:
         if not isinstance(self.handover_rule, HandoverRule):
             raise SupervisorError(f"SupervisorSettings.handover_rule = {self.handover_rule!r}: "
                                   f"expected one of {[r.value for r in HandoverRule]}")
-        for name in ("switch_angle", "spin_up_fraction", "rest_rate", "fall_angle", "lying_angle", "dwell_s",
+        for name in ("switch_angle", "spin_up_fraction", "rest_rate", "fall_angle", "lying_angle", "runaway_yaw_rate", "dwell_s",
                      "rest_dwell_s", "tilt_timeout_s", "blend_s", "rate_window_s", "torque_rate_limit",
                      "brake_rate"):
             v = getattr(self, name)
@@ -158,7 +161,8 @@ class Supervisor:
         handover = (mode == Mode.TILT_UP) & dwell & guard
         new[handover] = Mode.BALANCE
         new[(mode == Mode.TILT_UP) & (self.t_mode >= st.tilt_timeout_s) & ~guard] = Mode.FALLEN
-        new[(mode == Mode.BALANCE) & (np.abs(est.theta) > st.fall_angle)] = Mode.FALLEN
+        lost = (np.abs(est.theta) > st.fall_angle) | (np.abs(est.yaw_rate) > st.runaway_yaw_rate)
+        new[(mode == Mode.BALANCE) & lost] = Mode.FALLEN
         new[(mode == Mode.FALLEN) & dwell & (self.t_rest >= st.rest_dwell_s)] = Mode.LYING
         changed = new != mode
         self.t_mode = np.where(changed, 0.0, self.t_mode + dt)
@@ -180,7 +184,9 @@ class Supervisor:
         zeros = np.zeros((n, 3))
         spin = np.stack([-p.drift_gain * est.forward_speed, -p.drift_gain * est.forward_speed,
                          flywheel_servo(flywheel_speed, p)], axis=1)
-        fallen = np.stack([np.zeros(n), np.zeros(n), flywheel_servo(flywheel_speed, p)], axis=1)
+        # yaw brake: τ_d = (r/2d) J_z,upright k_Ω (0 − Ω̂), common mode off
+        td = -p.r_over_2d * p.J_yaw_upright * p.k_yaw * est.yaw_rate
+        fallen = np.stack([-td, td, flywheel_servo(flywheel_speed, p)], axis=1)
         # blend into BALANCE: u = (1 − λ) u_tilt + λ u_bal, λ = t/blend
         lam = np.clip((self.t_mode + dt) / st.blend_s, 0.0, 1.0)[:, None]
         bal = (1 - lam) * tl.unclipped + lam * bo.command

@@ -185,7 +185,7 @@ def test_supervisor_cannot_chatter_on_a_noisy_guard(design):
 
 # --- closed-loop runs -----------------------------------------------------------------------------
 
-PUSH_TIP = 2.0      # N s at 0.2 m: enough to tip the reference vehicle over under LQR
+PUSH_TIP = 1.6      # N s at the CoM height (0.11 m): tips the reference vehicle over (1.0 N s it catches)
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +195,7 @@ def batch_lyapunov(design):
     loop = LoopSettings(duration=16.0)
     system = build_system(design, n=n, loop=loop, delay_samples=np.array([0, 0, 1]))
     x0 = np.tile(resting_state("reference", flywheel_speed=NOMINAL_WF), (n, 1))
-    push = Push(impulse=np.array([[0, 0, 0], [PUSH_TIP, 0, 0], [0, 0, 0]], float), point=np.array([0, 0, 0.2]),
+    push = Push(impulse=np.array([[0, 0, 0], [PUSH_TIP, 0, 0], [0, 0, 0]], float), point=np.array([0, 0, 0.11]),
                 delay=np.array([np.nan, 1.0, np.nan]))
     return system.run(x0, trial_generators(11, n), push=push)
 
@@ -229,7 +229,8 @@ def test_reference_stands_up_and_balances_for_10_s_lqr(batch_lyapunov):
     # bounded command jump at the switch: ≤ 10 % of the wheel torque limit (measured ~0.02 N m)
     h = handover_details(log, 0)
     assert max(h["jump_Nm"][:2]) <= 0.1 * 1.2
-    assert all(v >= 0 for v in margins(m, Requirements()).values() if v is not None)
+    failing = {k: v for k, v in margins(m, Requirements()).items() if v is not None and v < 0}
+    assert not failing, (failing, m)
 
 
 def test_shove_tips_it_over_and_it_recovers(batch_lyapunov):
