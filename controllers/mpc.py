@@ -239,6 +239,7 @@ class MpcConstraints:
     C_soft: np.ndarray | None = None           #: (ns, nx)
     soft_min: np.ndarray | None = None         #: (ns,), units of C_soft x
     soft_max: np.ndarray | None = None         #: (ns,)
+    soft_weight: np.ndarray | None = None      #: (ns,) > 0, multiplies soft_penalty per soft row (default 1)
 
     def __post_init__(self):
         u_min = as_array(self.u_min, "u_min", (None,), finite=False)
@@ -259,6 +260,13 @@ class MpcConstraints:
             object.__setattr__(self, C, Cv[keep])
             object.__setattr__(self, lo, lov[keep])
             object.__setattr__(self, hi, hiv[keep])
+            if C == "C_soft":
+                w = np.ones(Cv.shape[0]) if self.soft_weight is None else as_array(self.soft_weight, "soft_weight", (Cv.shape[0],))
+                if not np.all(w > 0):
+                    raise MpcError(f"soft_weight = {w.tolist()}: must be > 0")
+                object.__setattr__(self, "soft_weight", w[keep])
+        if self.C_soft is None and self.soft_weight is not None:
+            raise MpcError("soft_weight: given without C_soft")
 
     def check_model(self, model: DiscreteLinearModel) -> None:
         if self.u_min.shape[0] != model.nu:
@@ -281,7 +289,7 @@ class MpcConstraints:
 
 def balance_constraints(vehicle, model: DiscreteLinearModel, *, soft_tilt_deg: float = 10.0,
                         wheel_speed_fraction: float = 0.95,
-                        flywheel_speed_fraction: float | None = None) -> MpcConstraints:
+                        flywheel_speed_fraction: float | None = None, soft_wheel_speed: bool = True) -> MpcConstraints:
     """The balance MPC's constraints from a vehicle's limits, for the state layout of
     :mod:`plants.linearise` (states found by name: ``theta``, ``v``, ``theta_dot``, ``yaw_rate``,
     ``flywheel_speed``; the inputs are the two wheel torques and the flywheel torque).
@@ -322,8 +330,18 @@ def balance_constraints(vehicle, model: DiscreteLinearModel, *, soft_tilt_deg: f
     Cs = np.zeros((1, model.nx))
     Cs[0, i["theta"]] = 1.0
     b = math.radians(soft_tilt_deg)
-    return MpcConstraints(u_min=-tmax, u_max=tmax, C_bound=Cb, w_min=-wmax, w_max=wmax,
-                          C_soft=Cs, soft_min=[-b], soft_max=[b])
+    if not soft_wheel_speed:
+        return MpcConstraints(u_min=-tmax, u_max=tmax, C_bound=Cb, w_min=-wmax, w_max=wmax,
+                              C_soft=Cs, soft_min=[-b], soft_max=[b])
+    # Soft wheel speeds: a state that is already past the bound (a push, a slip) keeps the QP
+    # feasible instead of handing the step to LQR; each row's penalty is scaled by (b / w_max)²
+    # so that a violation by the same fraction of its bound costs the same as the tilt's.
+    keep = np.isfinite(wmax)
+    Cs = np.vstack([Cs, Cb[keep]])
+    lo = np.concatenate([[-b], -wmax[keep]])
+    hi = np.concatenate([[b], wmax[keep]])
+    return MpcConstraints(u_min=-tmax, u_max=tmax, C_soft=Cs, soft_min=lo, soft_max=hi,
+                          soft_weight=np.square(b / hi))
 
 
 # --------------------------------------------------------------------------------------------
@@ -521,7 +539,7 @@ def _build_sparse(model, cons, Q, R, PN, N, rho, stages):
     for k in range(N):
         Pt.block(iu(k), iu(k), R, keep_zeros=False, upper=True)
     if ns:
-        Pt.block(ie, ie, rho * np.eye(ns), keep_zeros=False, upper=True)
+        Pt.block(ie, ie, rho * np.diag(cons.soft_weight), keep_zeros=False, upper=True)
     P = Pt.csc((n, n))
 
     At = _Triplets()
@@ -593,7 +611,7 @@ def _build_condensed(model, cons, Q, R, PN, N, rho, stages):
     Pt = _Triplets()
     Pt.block(0, 0, H, upper=True)
     if ns:
-        Pt.block(nU, nU, rho * np.eye(nE), keep_zeros=False, upper=True)
+        Pt.block(nU, nU, rho * np.diag(cons.soft_weight), keep_zeros=False, upper=True)
     P = Pt.csc((n, n))
     Gq = Gam.T @ Qbar @ Phi
     Hq = sp.vstack([sp.csr_matrix(-Gam.T @ Qbar), sp.csr_matrix((nE, N * nx))], format="csr")

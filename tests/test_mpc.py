@@ -119,6 +119,7 @@ def test_reference_tracking_is_lqr_about_the_reference(model):
 def test_closed_loop_linear_respects_limits(model, form):
     mpc = M.LinearMpc.for_vehicle(VEH, model, settings(form))   # default OSQP settings
     c = mpc.qp.constraints
+    wheels = M.balance_constraints(VEH, model, soft_wheel_speed=False)   # only for its wheel-speed rows
     x0 = x = tilted(model, 0.35, 1.0, 0.5)
     saturated = 0
     w_max_seen = 0.0
@@ -135,10 +136,10 @@ def test_closed_loop_linear_respects_limits(model, form):
             clips.append(st.clip)
         saturated += int(np.any(np.isclose(np.abs(st.u), c.u_max, rtol=1e-3)))
         x = step_linear(model, x, st.u)
-        w = c.C_bound @ x
-        w_max_seen = max(w_max_seen, float(np.max(np.abs(w[:2]) / c.w_max[:2])))
+        w = wheels.C_bound[:2] @ x                        # the two wheel speeds, rad/s
+        w_max_seen = max(w_max_seen, float(np.max(np.abs(w) / wheels.w_max[:2])))
     assert saturated > 5, "the start should saturate the torques for a while"
-    assert w_max_seen <= 1.0 + 1e-3
+    assert w_max_seen <= 1.0
     # stable: the LQR cost-to-go x̃ᵀ P x̃ has decayed (the position loop's slowest pole is ~2 s,
     # so the state is not yet zero)
     P = mpc.qp.P_terminal
@@ -149,10 +150,72 @@ def test_closed_loop_linear_respects_limits(model, form):
     assert mpc.stats.fallbacks <= 0.01 * mpc.stats.steps
 
 
+def test_soft_wheel_speed_bound_lowers_the_peak(model):
+    # Rolling at 4.3 m/s (53.8 rad/s at the wheels) toward the position set-point: clipped LQR
+    # drives the wheels to 78 rad/s on the linear model; the MPC, which sees the 57 rad/s bound
+    # in its prediction, keeps the peak lower.  (Both exceed it: braking to the set-point needs
+    # the wheels to run ahead first; the bound is soft so the QP stays feasible.)
+    mpc = M.LinearMpc.for_vehicle(VEH, model, settings())
+    c = mpc.qp.constraints
+    W = M.balance_constraints(VEH, model, soft_wheel_speed=False).C_bound[:2]
+    peaks = {}
+    for ctrl in ("lqr", "mpc"):
+        x = tilted(model, v=4.3)
+        mpc.reset()
+        peak = 0.0
+        for _ in range(1500):
+            u = mpc.step(x).u if ctrl == "mpc" else M.saturated_lqr(x, mpc.K, model.x_eq, model.u_eq, c.u_min, c.u_max)
+            x = step_linear(model, x, u)
+            peak = max(peak, float(np.max(np.abs(W @ x))))
+        peaks[ctrl] = peak
+    assert peaks["mpc"] < 0.95 * peaks["lqr"]
+
+
+# --- the nonlinear plant ----------------------------------------------------------------------
+
+def test_nonlinear_plant_mpc_holds_where_saturated_lqr_falls(model):
+    """From rest at θ₀ = 0.7 rad (40°) on plants.multibody.Plant (contact, slip, motor limits):
+    clipped LQR swings through the upright, overshoots backward and falls (its wheels slip and
+    spin up), while the MPC, with the same weights and limits, holds it; every MPC command is
+    within the torque limits."""
+    from plants import multibody as MB
+    from plants.linearise import balance_coordinates
+    mpc = M.LinearMpc.for_vehicle(VEH, model, settings())
+    c = mpc.qp.constraints
+    pm = MB.PlantModel.from_vehicle(VEH, 1)
+    x0 = MB.rolling_state(VEH, theta=0.7, flywheel_speed=model.x_eq[model.state_index("flywheel_speed")])
+    result = {}
+    for ctrl, seconds in (("lqr", 0.6), ("mpc", 2.0)):
+        plant = MB.Plant(pm)
+        plant.reset(x0)
+        mpc.reset()
+        theta_min, fell = 0.0, False
+        for _ in range(int(round(seconds / model.dt))):
+            xb = balance_coordinates(plant.x[0], VEH)
+            if ctrl == "mpc":
+                u = mpc.step(xb).u
+                assert np.all(u <= c.u_max) and np.all(u >= c.u_min)
+            else:
+                u = M.saturated_lqr(xb, mpc.K, model.x_eq, model.u_eq, c.u_min, c.u_max)
+            plant.step(u[None], model.dt)
+            th = float(plant.x[0, 3])
+            theta_min = min(theta_min, th)
+            if abs(th) > 1.2:                      # past 69°: on its way to the floor
+                fell = True
+                break
+        result[ctrl] = (fell, theta_min, th)
+    assert result["lqr"][0], f"saturated LQR should fall from 0.7 rad: {result['lqr']}"
+    fell, theta_min, th = result["mpc"]
+    assert not fell and theta_min > -0.5 and abs(th) < 0.1, result["mpc"]
+    # the hard solves at the start hand some steps to saturated LQR; the MPC carries the rest
+    s = mpc.stats
+    assert s.solved > 0.8 * s.steps, s
+
+
 # --- failures hand over to saturated LQR ------------------------------------------------------
 
 def _contradictory(model):
-    c = M.balance_constraints(VEH, model)
+    c = M.balance_constraints(VEH, model, soft_wheel_speed=False)
     # the same wheel speed bounded to [1, 2] and to [−2, −1] rad/s: no x̃_1 can meet both
     Cb = np.vstack([c.C_bound, c.C_bound[:1], c.C_bound[:1]])
     w_min = np.concatenate([c.w_min, [1.0, -2.0]])

@@ -101,7 +101,8 @@ def test_c_in_the_loop_respects_limits(model, tmp_path):
         st = c.step(x)
         assert np.all(st.u <= cons.u_max) and np.all(st.u >= cons.u_min)
         x = plant(model, x, st.u)
-        assert np.all(np.abs(cons.C_bound @ x) <= cons.w_max * (1 + 1e-3))
+        # torques hard; wheel speeds soft: within 1 % of their bound
+        assert np.all(np.abs(cons.C_soft[1:] @ x) <= cons.soft_max[1:] * 1.01)
     P = py.qp.P_terminal
     assert (x - model.x_eq) @ P @ (x - model.x_eq) < 1e-2 * (x0 - model.x_eq) @ P @ (x0 - model.x_eq)
     assert c.fallbacks <= 0.01 * c.steps
