@@ -19,10 +19,11 @@ Rows implemented here:
 
 1. plant throughput: :class:`plants.multibody.Plant` stepping a batch of 1, 100, 1,000 and 10,000
    trials (``Plant.step`` over a 2 ms control period = 4 RK4 substeps of 0.5 ms, the closed loop's
-   step, stick/slip update included) against a per-trial ``scipy.integrate.solve_ivp`` (RK45,
-   rtol 1e-6, atol 1e-9) of the same plant (same ``rhs``, one trial, same initial state, command
-   and simulated time); trial-steps/s = trials × RK4 steps of 0.5 ms / time.  Also the hull
-   contact path (1,000 trials lying on the floor) without a baseline.
+   step, stick/slip update included; per-trial parameters; balancing states near upright, reset
+   every 20 ms, wheels rolling) against a per-trial ``scipy.integrate.solve_ivp`` (RK45, rtol 1e-6,
+   atol 1e-9) of the same plant (same ``rhs``, one trial, same initial state, command and 20 ms
+   simulated); trial-steps/s = trials × RK4 steps of 0.5 ms / time.  Also the hull contact path
+   (1,000 trials lying on the floor) without a baseline.
 4. estimator step: :func:`controllers.estimators.kf_step` batched over 1,000 trials against
    filterpy's ``KalmanFilter`` ``predict``/``update`` per trial (the same filter: F, Q, H, R from
    the design), per trial-step; and the whole :func:`~controllers.estimators.estimator_step`
@@ -184,29 +185,41 @@ def _plant_batch(n: int, rng, *, lying: bool = False):
         x0 = np.stack([rolling_state(p[i], theta=th[i], yaw_rate=rng.uniform(3, 5), flywheel_speed=wf)
                        for i in range(n)])
     else:
-        x0 = np.stack([rolling_state(p[i], theta=0.05 * rng.standard_normal(), theta_dot=0.2 * rng.standard_normal(),
+        x0 = np.stack([rolling_state(p[i], theta=0.03 * rng.standard_normal(), theta_dot=0.1 * rng.standard_normal(),
                                      yaw_rate=rng.uniform(-1, 1), forward_speed=0.1 * rng.standard_normal(),
                                      flywheel_speed=wf * rng.uniform(0.9, 1.1)) for i in range(n)])
-    cmd = np.column_stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n), rng.uniform(-0.02, 0.02, n)])
+    cmd = np.column_stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n), rng.uniform(-0.01, 0.01, n)])
     return model, x0, cmd
 
 
+RESET_EVERY = 10           #: samples (20 ms simulated) between resets to the initial states
+
+
 def _ours_plant(model, x0, cmd, repeats: int):
+    """Plant.step samples; (stats s per trial-step, CPU median s per trial-step, trials that slipped)."""
     from plants.multibody import Plant, PlantSettings
     plant = Plant(model, PlantSettings(dt=PLANT_DT))
-    wall, cpu = sample(lambda: plant.step(cmd, CONTROL_PERIOD), repeats=repeats, warmup=2,
-                       reset=lambda: plant.reset(x0), reset_every=10)
+    slipped = np.zeros(model.n, bool)
+
+    def one():
+        _, s = plant.step(cmd, CONTROL_PERIOD)
+        slipped[:] |= s
+    wall, cpu = sample(one, repeats=repeats, warmup=2, reset=lambda: plant.reset(x0), reset_every=RESET_EVERY)
     work = model.n * round(CONTROL_PERIOD / PLANT_DT)          # trial-steps per sample
-    return Stats.of(wall).scaled(work), float(np.median(cpu)) / work
+    return Stats.of(wall).scaled(work), float(np.median(cpu)) / work, int(slipped.sum())
 
 
 def _solve_ivp_plant(model, x0, cmd, trials: int, t_end: float):
-    """Per-trial solve_ivp of the same rhs over t_end; (stats s per trial-step, max |Δθ| vs RK4)."""
+    """Per-trial solve_ivp of the same rhs over t_end.
+
+    Returns (stats s per trial-step, CPU median s per trial-step, max |Δθ| vs RK4 rad, median rhs calls).
+    """
     from scipy.integrate import solve_ivp
     from plants import state as S
     from plants.multibody import Plant, PlantSettings, rhs, subset_model
     wall = np.empty(trials)
     cpu = np.empty(trials)
+    nfev = np.empty(trials)
     dth = 0.0
     for i in range(trials):
         m1 = subset_model(model, [i])
@@ -220,12 +233,13 @@ def _solve_ivp_plant(model, x0, cmd, trials: int, t_end: float):
         sol = solve_ivp(f, (0.0, t_end), x0[i], method="RK45", rtol=1e-6, atol=1e-9)
         cpu[i] = CPU() - c0
         wall[i] = WALL() - w0
+        nfev[i] = sol.nfev
         plant = Plant(m1, PlantSettings(dt=PLANT_DT))
         plant.reset(x0[i])
         plant.step(c1, t_end)
         dth = max(dth, abs(sol.y[S.THETA, -1] - plant.x[0, S.THETA]))
     steps = t_end / PLANT_DT
-    return Stats.of(wall).scaled(steps), float(np.median(cpu)) / steps, dth
+    return Stats.of(wall).scaled(steps), float(np.median(cpu)) / steps, dth, float(np.median(nfev))
 
 
 def plant_throughput(quick: bool) -> list[BenchRow]:
@@ -233,15 +247,15 @@ def plant_throughput(quick: bool) -> list[BenchRow]:
     rng = np.random.default_rng(np.random.SeedSequence(2024, spawn_key=(1,)))
     sizes = (1, 100, 1000, 10000)
     repeats = {1: 20, 100: 20, 1000: 20, 10000: 5} if quick else {1: 100, 100: 100, 1000: 100, 10000: 25}
-    t_end = 0.02 if quick else 0.1
-    m_b, x_b, c_b = _plant_batch(4 if quick else 10, rng)
-    base, base_cpu, dth = _solve_ivp_plant(m_b, x_b, c_b, m_b.n, t_end)
-    base_name = (f"scipy solve_ivp RK45 rtol 1e-6 atol 1e-9, one trial at a time, {t_end * 1e3:.0f} ms simulated "
-                 f"(|Δθ| vs RK4 ≤ {dth:.1e} rad)")
+    t_end = RESET_EVERY * CONTROL_PERIOD                       # the simulated window of ours, 20 ms
+    m_b, x_b, c_b = _plant_batch(4 if quick else 20, rng)
+    base, base_cpu, dth, nfev = _solve_ivp_plant(m_b, x_b, c_b, m_b.n, t_end)
+    base_name = (f"scipy solve_ivp RK45 rtol 1e-6 atol 1e-9, one trial at a time, {t_end * 1e3:.0f} ms simulated: "
+                 f"{nfev:.0f} rhs calls (RK4: {4 * round(t_end / PLANT_DT)}), |Δθ| vs RK4 ≤ {dth:.1e} rad")
     rows = []
     for n in sizes:
         model, x0, cmd = _plant_batch(n, rng)
-        ours, cpu = _ours_plant(model, x0, cmd, repeats[n])
+        ours, cpu, slipped = _ours_plant(model, x0, cmd, repeats[n])
         goal, met = "", None
         if n == 1000:
             goal = f">= {PLANT_GOAL:.0e} trial-steps/s at 1,000 trials (CPU time)"
@@ -249,9 +263,10 @@ def plant_throughput(quick: bool) -> list[BenchRow]:
         rows.append(BenchRow(row=1, name=f"plant RHS + RK4 (dt 0.5 ms), {n:,} trial{'s' if n > 1 else ''}",
                              per="trial-step", ours=ours, baseline=base, baseline_name=base_name, goal=goal,
                              met=met, ours_cpu_median=cpu, baseline_cpu_median=base_cpu,
-                             rate_unit="trial-steps/s"))
+                             rate_unit="trial-steps/s",
+                             note=f"{slipped} of {n} trials slipped (general path)" if slipped else ""))
     model, x0, cmd = _plant_batch(1000, rng, lying=True)
-    ours, cpu = _ours_plant(model, x0, cmd, repeats[1000] // 2)
+    ours, cpu, _ = _ours_plant(model, x0, cmd, repeats[1000] // 2)
     rows.append(BenchRow(row=1, name="plant RHS + RK4, 1,000 trials lying on the hull (contact path)",
                          per="trial-step", ours=ours, ours_cpu_median=cpu, rate_unit="trial-steps/s",
                          note="no goal: the stiff hull contact is the slower path"))
@@ -441,7 +456,8 @@ def format_table(results, info: dict | None = None, quick: bool = False) -> str:
     lines = []
     for r in results:
         if isinstance(r, Skipped):
-            lines.append((str(r.row), r.name, "", ("FAILED: " if r.failed else "skipped: ") + r.reason,
+            reason = r.reason if len(r.reason) <= 60 else r.reason[:57] + "..."
+            lines.append((str(r.row), r.name, "", ("FAILED: " if r.failed else "skipped: ") + reason,
                           "", "", "", "", "", "", "", "", ""))
             continue
         rate = f"{r.rate:.3g} {r.rate_unit}" if r.rate else "-"
