@@ -63,7 +63,7 @@ from plants.checks import InputError
 from plants.state import INPUT_NAMES, INPUT_UNITS
 from plants.vehicle import to_dict as vehicle_to_dict
 from .balance import SolverStatus
-from .estimators import EstimatorDesign, KalmanDesign, H_ACCEL, H_GYRO
+from .estimators import EstimatorDesign, KalmanDesign, H_ACCEL, H_GYRO, export_coefficients
 from .handover import HandoverSet
 from .supervisor import HandoverRule, Mode, SupervisorSettings
 from .tiltup import TiltupParams
@@ -230,7 +230,9 @@ def _estimator_sections(est: EstimatorDesign) -> dict:
             "K_ss_still": _leaf(t.K_ss_still, "SI", "steady-state Kalman gain at rest"),
             "P_ss_still": _leaf(t.P_ss_still, "SI", "steady-state posterior covariance at rest"),
             "bandwidth": _leaf(t.bandwidth, "Hz", "-3 dB of theta_acc -> theta_hat, moving (null: not found)"),
+            "bandwidth_still": _leaf(t.bandwidth_still, "Hz", "-3 dB of theta_acc -> theta_hat at rest (null: not found)"),
         }
+        _element_units(out["kalman"], est)
     else:
         out["complementary"] = {
             "k_theta": _leaf(t.k_theta, "1", "2 zeta w_c dt, moving"),
@@ -255,6 +257,19 @@ def _estimator_sections(est: EstimatorDesign) -> dict:
     return out
 
 
+def _element_units(kalman: dict, est: EstimatorDesign) -> None:
+    """Per-element units of the Kalman matrices, from controllers/estimators.export_coefficients."""
+    coeff = export_coefficients(est)
+    for name, key in (("F", "kf_F{i}{j}"), ("Q", "kf_Q{i}{j}"), ("P0", "kf_P0{i}{j}"), ("P_ss", "kf_Pss{i}{j}")):
+        units = [[coeff.get(key.format(i=i, j=j), (None, None))[1] for j in range(3)] for i in range(3)]
+        if all(u is not None for row in units for u in row):
+            kalman[name]["element_units"] = units
+    for name, stem in (("K_ss", "kf_Kss_"), ("K_ss_still", "kf_Kss_still_")):
+        units = [[coeff.get(f"{stem}{col}{i}", (None, None))[1] for col in ("gyro", "accel")] for i in range(3)]
+        if all(u is not None for row in units for u in row):
+            kalman[name]["element_units"] = units
+
+
 _LAW_DOCS = {
     "J": ("kg m^2", "pitch inertia about the axle, I2 + I'0"), "mgh": ("N m", "m g h"),
     "c": ("kg m^2", "Delta I + r m h"), "I_fly": ("kg m^2", "flywheel axial inertia I'1"),
@@ -274,41 +289,59 @@ _LAW_DOCS = {
 }
 
 
+def _known_fields(obj, docs: dict, where: str):
+    """Every field of ``obj`` must be one the exporter (and the C step) knows: a new parameter on the
+    Python side must not be dropped silently from the firmware."""
+    unknown = [f.name for f in fields(obj) if f.name not in docs]
+    if unknown:
+        raise ExportError(f"{where}: {', '.join(unknown)} not known to controllers/export.py and the C step "
+                          f"(controllers/c/): port them first")
+
+
 def _law_section(p: TiltupParams) -> dict:
+    _known_fields(p, _LAW_DOCS, "TiltupParams")
     out = {}
     for f in fields(p):
-        unit, doc = _LAW_DOCS.get(f.name, ("SI", f.name))
+        unit, doc = _LAW_DOCS[f.name]
         out[f.name] = _leaf(np.asarray(getattr(p, f.name), float) if f.name == "torque_limit"
                             else float(getattr(p, f.name)), unit, doc)
     return out
 
 
+_SUPERVISOR_DOCS = {
+    "handover_rule": ("code", "0 Lyapunov set V <= rho, 1 angle |theta| <= switch_angle"),
+    "switch_angle": ("rad", "angle rule: |theta| <= this hands over"),
+    "spin_up_fraction": ("1", "w_f >= this x nominal ends SPIN_UP"),
+    "rest_rate": ("rad/s", "|theta_dot| below this is at rest"),
+    "fall_angle": ("rad", "BALANCE -> FALLEN beyond this"),
+    "lying_angle": ("rad", "FALLEN -> LYING beyond this, at rest"),
+    "runaway_yaw_rate": ("rad/s", "BALANCE -> FALLEN beyond this yaw rate (grip lost)"),
+    "dwell_s": ("s", "minimum time in a mode before a guard may fire"),
+    "rest_dwell_s": ("s", "at rest this long before FALLEN -> LYING"),
+    "tilt_timeout_s": ("s", "TILT_UP without a handover -> FALLEN"),
+    "blend_s": ("s", "command blend into BALANCE, lambda = (t + dt)/blend_s"),
+    "rate_window_s": ("s", "rate limiting after the switch"),
+    "torque_rate_limit": ("N m/s", "per motor, within rate_window_s"),
+    "brake_rate": ("rad/s^2", "yaw braking of the balance reference"),
+}
+
+
 def _supervisor_section(st: SupervisorSettings, dt: float) -> dict:
-    steps = {name: steps_to_reach(getattr(st, name), dt)
-             for name in ("dwell_s", "rest_dwell_s", "tilt_timeout_s", "rate_window_s", "blend_s")}
-    cap = max(steps.values()) + 1
-    return {
-        "handover_rule": _leaf(HANDOVER_RULE_CODES[st.handover_rule.value], "code",
-                               "0 Lyapunov set V <= rho, 1 angle |theta| <= switch_angle"),
-        "switch_angle": _leaf(st.switch_angle, "rad", "angle rule: |theta| <= this hands over"),
-        "spin_up_fraction": _leaf(st.spin_up_fraction, "1", "w_f >= this x nominal ends SPIN_UP"),
-        "rest_rate": _leaf(st.rest_rate, "rad/s", "|theta_dot| below this is at rest"),
-        "fall_angle": _leaf(st.fall_angle, "rad", "BALANCE -> FALLEN beyond this"),
-        "lying_angle": _leaf(st.lying_angle, "rad", "FALLEN -> LYING beyond this, at rest"),
-        "dwell_s": _leaf(st.dwell_s, "s", "minimum time in a mode before a guard may fire"),
-        "dwell_steps": _leaf(steps["dwell_s"], "steps", "dwell_s as a step count"),
-        "rest_dwell_s": _leaf(st.rest_dwell_s, "s", "at rest this long before FALLEN -> LYING"),
-        "rest_dwell_steps": _leaf(steps["rest_dwell_s"], "steps", "rest_dwell_s as a step count"),
-        "tilt_timeout_s": _leaf(st.tilt_timeout_s, "s", "TILT_UP without a handover -> FALLEN"),
-        "tilt_timeout_steps": _leaf(steps["tilt_timeout_s"], "steps", "tilt_timeout_s as a step count"),
-        "blend_s": _leaf(st.blend_s, "s", "command blend into BALANCE, lambda = (t + dt)/blend_s"),
-        "blend_steps": _leaf(steps["blend_s"], "steps", "blend_s as a step count"),
-        "rate_window_s": _leaf(st.rate_window_s, "s", "rate limiting after the switch"),
-        "rate_window_steps": _leaf(steps["rate_window_s"], "steps", "rate_window_s as a step count"),
-        "torque_rate_limit": _leaf(st.torque_rate_limit, "N m/s", "per motor, within rate_window_s"),
-        "brake_rate": _leaf(st.brake_rate, "rad/s^2", "yaw braking of the balance reference"),
-        "step_cap": _leaf(cap, "steps", "timer counters saturate here (beyond every threshold)"),
-    }
+    _known_fields(st, _SUPERVISOR_DOCS, "SupervisorSettings")
+    out = {}
+    steps = {}
+    for f in fields(st):
+        unit, doc = _SUPERVISOR_DOCS[f.name]
+        if f.name == "handover_rule":
+            out[f.name] = _leaf(HANDOVER_RULE_CODES[st.handover_rule.value], unit, doc)
+            continue
+        out[f.name] = _leaf(float(getattr(st, f.name)), unit, doc)
+        if f.name.endswith("_s"):
+            # the timer threshold as a step count (module docstring: Timers)
+            steps[f.name] = steps_to_reach(getattr(st, f.name), dt)
+            out[f.name[:-2] + "_steps"] = _leaf(steps[f.name], "steps", f"{f.name} as a step count")
+    out["step_cap"] = _leaf(max(steps.values()) + 1, "steps", "timer counters saturate here (beyond every threshold)")
+    return out
 
 
 def _schedule_section(sch) -> dict:

@@ -47,13 +47,21 @@ def _is_design_file(spec: str) -> bool:
     return spec not in PRESETS and path.suffix.lower() == ".json"
 
 
-def design_from_file(path, vehicle=None):
-    """ControllerDesign from a ``tiltup design --out`` artefact (the handover set and the law rebuilt
-    from its gain schedule and the vehicle, as verification/system.controller_design does)."""
-    from controllers.design import BalanceDesign, inputs_hash
+def controller_design_from_balance(vehicle, balance):
+    """ControllerDesign of a given balance design: the handover set and the tilt-up law built from its
+    gain schedule and the vehicle exactly as verification/system.controller_design builds them."""
     from controllers.handover import design_handover_set
     from controllers.tiltup import TiltupSettings, design_tiltup
     from .system import ControllerDesign, _schedule_models
+    v = load_vehicle(vehicle)
+    u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
+    hs = design_handover_set(_schedule_models(v, balance), u_max=u_max, theta_max=math.radians(10.0))
+    return ControllerDesign(v, balance, hs, design_tiltup(v, TiltupSettings()))
+
+
+def design_from_file(path, vehicle=None):
+    """ControllerDesign from a ``tiltup design --out`` artefact (its vehicle must match its inputs hash)."""
+    from controllers.design import BalanceDesign, inputs_hash
 
     path = Path(path)
     try:
@@ -78,9 +86,7 @@ def design_from_file(path, vehicle=None):
     if inputs_hash(v, balance.settings) != balance.inputs_hash:
         raise InputError(f"{path}: inputs_hash = {balance.inputs_hash[:16]}…: the design was not made for vehicle "
                          f"{v.name!r} ({v.source}) with its settings")
-    u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
-    hs = design_handover_set(_schedule_models(v, balance), u_max=u_max, theta_max=math.radians(10.0))
-    return ControllerDesign(v, balance, hs, design_tiltup(v, TiltupSettings()))
+    return controller_design_from_balance(v, balance)
 
 
 def run(args) -> int:

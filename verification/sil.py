@@ -41,7 +41,7 @@ from plants.sensors import ControlSample
 from .closed_loop import ClosedLoop, LoopSettings
 
 __all__ = ["CFLAGS", "SilError", "controller_artefact", "build_library", "CController", "SensorLog", "Replay",
-           "replay_python", "replay_c", "compare", "SensorTap", "CBlock", "PythonBlock", "ControllerDispatch",
+           "replay_python", "replay_c", "compare", "scripted_log", "SensorTap", "CBlock", "PythonBlock", "ControllerDispatch",
            "controller_loop"]
 
 #: compiler flags of the issue (plus -O2); the tests add stricter warnings on top
@@ -226,10 +226,12 @@ def _empty_replay(K, n) -> Replay:
 
 
 def replay_python(design, log: SensorLog, *, supervisor: SupervisorSettings = SupervisorSettings(),
-                  tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True) -> Replay:
-    """The Python controller (fresh Estimator + Supervisor of build_system) over ``log``."""
-    block = PythonBlock(design, supervisor=supervisor, tilt_filter=tilt_filter, compensate=compensate)
+                  tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True,
+                  block: "PythonBlock | None" = None) -> Replay:
+    """The Python controller (fresh Estimator + Supervisor of build_system, or ``block`` reset) over ``log``."""
     K, n = log.flywheel_speed.shape
+    if block is None:
+        block = PythonBlock(design, supervisor=supervisor, tilt_filter=tilt_filter, compensate=compensate, n=n)
     block.reset(n)
     rep = _empty_replay(K, n)
     for k in range(K):
@@ -288,6 +290,72 @@ def compare(python: Replay, c: Replay, *, rel: float, abs_floor: float) -> Compa
                       abs_floor=abs_floor)
 
 
+def _smoothstep(t, t0, t1):
+    """0 before t0, 1 after t1, C¹ cubic in between."""
+    x = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def scripted_log(vehicle, *, seed: int = 0) -> SensorLog:
+    """Two scripted 10 s sensor sequences that drive the supervisor through every mode and guard.
+
+    Trial 0: lying at θ = +π/2 while the flywheel spins up over 1.5 s; from 2 s the body rises to the
+    upright in 2.5 s while yawing at up to 5 rad/s (TILT_UP → BALANCE); balances; tips over at 6 s
+    (BALANCE → FALLEN beyond 30°), lies still from 7.5 s (FALLEN → LYING → SPIN_UP → TILT_UP); a
+    saturated gyro (3.00–3.02 s), a clipped accelerometer (2.5–2.6 s) and a 3 m/s² jolt (5.00–5.05 s,
+    rejected) on the way.  Trial 1: lying on the other side (θ = −π/2) with the flywheel at speed,
+    never rises: TILT_UP times out (FALLEN), then LYING.
+
+    The IMU reads the kinematics of a body turning about a fixed O: ω_b = (−Ω sinθ, θ̇, Ω cosθ) and
+    f = g(−sinθ, 0, cosθ) + ω̇_b × p + ω_b × (ω_b × p), with white noise of the vehicle's densities
+    averaged over a control period and a constant gyro bias; the encoders count the counter-rotating
+    wheels, ω_{L,R} = ∓dΩ/r − θ̇.  Seeded (numpy Generator from ``seed``).
+    """
+    from plants.vehicle import load_vehicle
+    v = load_vehicle(vehicle)
+    dt = v.control_period
+    K, n = int(round(10.0 / dt)), 2
+    t = (np.arange(K) + 1) * dt
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    wf_nom = v.flywheel.nominal_speed
+    half = np.pi / 2
+    th = np.empty((K, n))
+    om = np.zeros((K, n))
+    wf = np.empty((K, n))
+    # trial 0: rise 2–4.5 s, hold, tip over 6–6.5 s to 0.8 rad, fall to lying by 7.5 s
+    th[:, 0] = (half * (1 - _smoothstep(t, 2.0, 4.5)) + 0.8 * _smoothstep(t, 6.0, 6.5)
+                + (half - 0.8) * _smoothstep(t, 6.5, 7.5)) + 0.002 * np.sin(2 * np.pi * 1.3 * t) * (t > 4.5) * (t < 6)
+    om[:, 0] = 5.0 * _smoothstep(t, 1.8, 2.3) * (1 - _smoothstep(t, 4.0, 4.6))
+    wf[:, 0] = wf_nom * _smoothstep(t, 0.0, 1.5)
+    th[:, 1] = -half
+    wf[:, 1] = wf_nom
+    thd = np.gradient(th, dt, axis=0)
+    thdd = np.gradient(thd, dt, axis=0)
+    omd = np.gradient(om, dt, axis=0)
+    s, c = np.sin(th), np.cos(th)
+    w = np.stack([-om * s, thd, om * c], axis=-1)
+    wdot = np.stack([-omd * s - om * c * thd, thdd, omd * c - om * s * thd], axis=-1)
+    p = np.asarray(v.imu.position, float)
+    f = (v.gravity * np.stack([-s, np.zeros_like(s), c], axis=-1) + np.cross(wdot, p)
+         + np.cross(w, np.cross(w, p)))
+    k = v.imu.rate / v.control.rate
+    sg = v.imu.gyro_noise_density * np.sqrt(v.imu.rate / k)
+    sa = v.imu.accel_noise_density * np.sqrt(v.imu.rate / k)
+    log = SensorLog.empty(K, n)
+    log.gyro[:] = w + sg * rng.standard_normal((K, n, 3)) + np.array([0.004, -0.006, 0.003])
+    log.accel[:] = f + sa * rng.standard_normal((K, n, 3))
+    log.gyro_saturated[(t >= 3.0) & (t < 3.02), 0] = True
+    log.accel_saturated[(t >= 2.5) & (t < 2.6), 0] = True
+    log.accel[(t >= 5.0) & (t < 5.05), 0, 0] += 3.0
+    d, r = v.wheels.half_track, v.wheels.radius
+    # wheels relative to the chassis with O fixed: ω_L,R = ∓ dΩ/r − θ̇; counts = floor(angle · cpr / 2π)
+    wl, wr = -d * om / r - thd, d * om / r - thd
+    ang = np.cumsum(np.stack([wl, wr], axis=-1), axis=0) * dt
+    log.counts[:] = np.floor(ang * v.encoders.counts_per_rev / (2 * np.pi)).astype(np.int64)
+    log.flywheel_speed[:] = wf
+    return log
+
+
 # --- closed loop with the C controller --------------------------------------------------------
 
 class SensorTap:
@@ -322,7 +390,6 @@ class PythonBlock:
 
     def __init__(self, design, *, supervisor: SupervisorSettings = SupervisorSettings(),
                  tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True, n: int = 1):
-        from .system import build_system
         self.design, self.kw = design, dict(supervisor=supervisor, tilt_filter=tilt_filter, compensate=compensate)
         self._build(n)
 

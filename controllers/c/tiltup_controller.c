@@ -509,7 +509,10 @@ void tiltup_step(tiltup_state *s, const tiltup_sensor_input *in, tiltup_output *
     if (handover) next = TILTUP_MODE_BALANCE;
     if (mode == TILTUP_MODE_TILT_UP && s->mode_steps >= TILTUP_SUPERVISOR_TILT_TIMEOUT_STEPS && !guard)
         next = TILTUP_MODE_FALLEN;
-    if (mode == TILTUP_MODE_BALANCE && R_FABS(e.theta) > TILTUP_SUPERVISOR_FALL_ANGLE) next = TILTUP_MODE_FALLEN;
+    /* BALANCE -> FALLEN: beyond the fall angle, or yawing away (the wheels lost their grip) */
+    if (mode == TILTUP_MODE_BALANCE && (R_FABS(e.theta) > TILTUP_SUPERVISOR_FALL_ANGLE
+                                        || R_FABS(e.yaw_rate) > TILTUP_SUPERVISOR_RUNAWAY_YAW_RATE))
+        next = TILTUP_MODE_FALLEN;
     if (mode == TILTUP_MODE_FALLEN && dwell && s->rest_steps >= TILTUP_SUPERVISOR_REST_DWELL_STEPS)
         next = TILTUP_MODE_LYING;
     changed = next != mode;
@@ -553,9 +556,11 @@ void tiltup_step(tiltup_state *s, const tiltup_sensor_input *in, tiltup_output *
         balance_command(s, xb, u_bal);
         for (i = 0; i < NU; i++) raw[i] = (R(1.0) - lam) * law_raw[i] + lam * u_bal[i];
     } else {
-        /* FALLEN: wheels off, flywheel speed held */
-        raw[0] = R(0.0);
-        raw[1] = R(0.0);
+        /* FALLEN: yaw brake tau_d = (r/2d) J_z,upright k_Omega (0 - Omega), common mode off;
+         * flywheel speed held */
+        tiltup_real td = -TILTUP_LAW_R_OVER_2D * TILTUP_LAW_J_YAW_UPRIGHT * TILTUP_LAW_K_YAW * e.yaw_rate;
+        raw[0] = -td;
+        raw[1] = td;
         raw[2] = flywheel_servo(wf);
     }
     for (i = 0; i < NU; i++) {

@@ -7,6 +7,10 @@
 
 #include "tiltup_controller.h"
 
+void tiltup_step_many(tiltup_state *states, const tiltup_sensor_input *inputs, tiltup_output *outputs, int32_t n);
+void tiltup_run(tiltup_state *s, const tiltup_sensor_input *seq, tiltup_output *outputs, int32_t steps);
+double tiltup_bench(const tiltup_sensor_input *seq, int32_t steps, int32_t repeats, double *loop_ns, double *step_ns);
+
 /* One step for n independent controllers (states[i] <- inputs[i]). */
 void tiltup_step_many(tiltup_state *states, const tiltup_sensor_input *inputs, tiltup_output *outputs, int32_t n)
 {
