@@ -29,7 +29,7 @@ from plants.linearise import linearise, operating_point
 
 VEH = "reference"
 BRYSON = (1.0, 0.1, 0.5, 1.0, 1.0, 100.0)   # s m, θ rad, v m/s, θ̇ rad/s, Ω rad/s, ω_f rad/s
-TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, adaptive_rho=1, polishing=True,
+TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, adaptive_rho=1,
              check_termination=5)
 FORMS = list(M.Formulation)
 

@@ -33,6 +33,7 @@ from controllers.lqr import SIGN_CONVENTION, LqrMethod
 from controllers.schedule import midpoint_check
 from plants.linearise import BalanceDynamics, balance_dynamics
 from plants.vehicle import Vehicle, load_vehicle
+from verification.mpc_report import mpc_section
 
 __all__ = ["DesignContext", "Section", "SECTIONS", "register_section", "design_report", "add_parser", "run"]
 
@@ -214,7 +215,8 @@ def _hold(ctx: DesignContext):
 
 #: The report, in order.  Append with :func:`register_section`.
 SECTIONS: list[Section] = [Section("open_loop", _open_loop), Section("lqr", _lqr), Section("margins", _margins),
-                           Section("schedule", _schedule), Section("validity", _validity), Section("hold", _hold)]
+                           Section("schedule", _schedule), Section("validity", _validity), Section("hold", _hold),
+                           Section("mpc", mpc_section)]
 
 
 def register_section(name: str, build: Callable, *, after: str | None = None) -> None:
@@ -251,6 +253,8 @@ def design_report(ctx: DesignContext, sections=None) -> tuple[dict, list[str]]:
         checks += [data["hold"]["nominal_held"], data["hold"]["catch_held"]]
     if "schedule" in data:
         checks.append(data["schedule"]["midpoints_unstable_elsewhere"] == 0)
+    if "mpc" in data:
+        checks += [c["passed"] for c in data["mpc"]["checks"].values()]
     data["checks_passed"] = bool(all(checks))
     lines += ["", f"checks: {'all passed' if data['checks_passed'] else 'SOME FAILED (see above)'}"]
     return data, lines

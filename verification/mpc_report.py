@@ -26,7 +26,7 @@ from controllers import mpc as M
 from plants.linearise import linearise
 
 UNCONSTRAINED_TOL = 1e-6   # N m
-TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, adaptive_rho=1, polishing=True)
+TIGHT = dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, adaptive_rho=1)   # (polishing prints to stdout)
 
 
 def mpc_settings(design) -> M.MpcSettings:
@@ -90,7 +90,7 @@ def mpc_section(ctx):
                                          "status": st.status.name},
             "closed_loop": {"passed": bool(loop_ok), "steps": stats.steps, "fallbacks": stats.fallbacks,
                             "by_status": stats.by_status, "max_over_limit_Nm": over,
-                            "median_solve_s": med, "final_theta_rad": float(x[ith])},
+                            "median_solve_s": med if math.isfinite(med) else None, "final_theta_rad": float(x[ith])},
         }}}
     lines = [
         f"MPC (controllers/mpc.py, OSQP): horizon {qp.horizon} steps = {qp.horizon * model.dt * 1e3:.4g} ms, "
