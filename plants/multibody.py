@@ -39,8 +39,9 @@ transposed state (13, n) and the contact forces are evaluated only at the first 
 Aux it returns).  The step is set by the stiffest regularised
 terms (the wheel slip law, slope μN/v_ε on the wheel's effective mass I_w/r², and the hull spring).
 Measured on the reference tilt-up from lying with slip and hull contact (tests/test_multibody.py,
-``test_integrator_converges_with_contact_and_slip``): θ after 0.5 s differs from a 0.125 ms run by
-0.04° at 0.5 ms, 2° at 1 ms and 8° at 2 ms.
+``test_integrator_converges_with_contact_and_slip``): θ after 0.5 s (36.2°) differs from a
+0.125 ms run by 8.3° at 2 ms, 2.0° at 1 ms, 0.0002° at 0.5 ms and 0.001° at 0.25 ms (below 1 ms
+the difference is set by when the contact and slip modes switch, not by the RK4 truncation).
 """
 from __future__ import annotations
 
