@@ -370,3 +370,24 @@ def test_bad_models_and_constraints():
     m = M.DiscreteLinearModel(A=np.eye(2), B=np.ones((2, 1)), dt=0.01, x_eq=np.zeros(2), u_eq=np.array([2.0]))
     with pytest.raises(M.MpcError, match="outside the input bounds"):
         M.design_mpc(m, M.MpcConstraints(u_min=[-1.0], u_max=[1.0]), Q=np.eye(2), R=np.eye(1), horizon=3)
+
+
+def test_textbook_baseline_solves_the_same_problem(model):
+    # The benchmark's baseline (OSQP's textbook sparse MPC) poses the same cost and limits with a
+    # slack per step: where no soft bound is violated both give the LQR move; at a saturating
+    # state both give the same saturated first move.
+    from verification.bench_rows_mpc import TextbookMpc
+    mpc = M.LinearMpc.for_vehicle(VEH, model, M.MpcSettings(horizon=30, bryson_state_max=BRYSON, constraint_stride=1,
+                                                            osqp=TIGHT))
+    base = TextbookMpc(mpc.qp)
+    base.solver.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000)
+    for x in (tilted(model, 0.01), tilted(model, 0.12, 0.3)):
+        np.testing.assert_allclose(base.step(x)[0], mpc.step(x).u, atol=1e-6)
+
+
+def test_bench_row_shape():
+    from verification.bench_rows_mpc import bench_mpc_row
+    r = bench_mpc_row(quick=True)
+    assert {"name", "ours_median_s", "ours_p99_s", "baseline_median_s", "ratio", "goal"} <= set(r)
+    assert r["ratio"] == pytest.approx(r["baseline_median_s"] / r["ours_median_s"])
+    assert 0 < r["ours_median_s"] <= r["ours_p99_s"]

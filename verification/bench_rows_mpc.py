@@ -61,34 +61,44 @@ def balance_mpc(model, formulation=M.Formulation.CONDENSED, *, vehicle=VEHICLE, 
 
 
 class TextbookMpc:
-    """The OSQP documentation's sparse MPC of the same problem, OSQP's default settings."""
+    """The OSQP documentation's sparse MPC of the same problem, OSQP's default settings.
+
+    Same cost, dynamics and limits as ours; the textbook way: every predicted state x_0..x_N and
+    input stacked, the soft bounds (tilt, and the wheel speeds when soft) with a slack per row and
+    step, s_lo − ε ≤ C_s x ≤ s_hi + ε, ε ≥ 0, penalised ρ w ε², at every step 1..N.
+    """
 
     def __init__(self, qp: M.MpcQp):
         m, c, N = qp.model, qp.constraints, qp.horizon
-        nx, nu, ns = m.nx, m.nu, c.n_soft
+        nx, nu, ns, nb = m.nx, m.nu, c.n_soft, c.n_bound
         self.nx, self.nu, self.x_eq, self.u_eq = nx, nu, m.x_eq, m.u_eq
+        w = np.ones(0) if ns == 0 else c.soft_weight
         P = sp.block_diag([sp.kron(sp.eye(N), qp.Q), qp.P_terminal, sp.kron(sp.eye(N), qp.R),
-                           qp.soft_penalty * sp.eye(N * ns)], format="csc")
-        nX, nU = (N + 1) * nx, N * nu
+                           qp.soft_penalty * sp.diags(np.tile(w, N))], format="csc")
+        nX, nU, nE = (N + 1) * nx, N * nu, N * ns
         # −x_0 = −x̃_0;  A x_k + B u_k − x_{k+1} = 0
         Ax = sp.kron(sp.eye(N + 1), -sp.eye(nx)) + sp.kron(sp.eye(N + 1, k=-1), m.A)
         Bu = sp.kron(sp.vstack([sp.csc_matrix((1, N)), sp.eye(N)]), m.B)
-        Aeq = sp.hstack([Ax, Bu, sp.csc_matrix((nX, N * ns))])
-        Ain = sp.hstack([sp.csc_matrix((nU, nX)), sp.eye(nU), sp.csc_matrix((nU, N * ns))])
+        blocks = [sp.hstack([Ax, Bu, sp.csc_matrix((nX, nE))]),
+                  sp.hstack([sp.csc_matrix((nU, nX)), sp.eye(nU), sp.csc_matrix((nU, nE))])]
+        lo = [np.zeros(nX), np.tile(c.u_min - m.u_eq, N)]
+        hi = [np.zeros(nX), np.tile(c.u_max - m.u_eq, N)]
         sel = sp.hstack([sp.csc_matrix((N, 1)), sp.eye(N)])          # x_1..x_N
-        Ab = sp.hstack([sp.kron(sel, c.C_bound), sp.csc_matrix((N * c.n_bound, nU + N * ns))])
-        E = sp.eye(N * ns)
-        # textbook soft bound: a slack per step, s_lo − ε ≤ C_s x ≤ s_hi + ε, ε ≥ 0
-        Cs = sp.kron(sel, c.C_soft)
-        As1 = sp.hstack([Cs, sp.csc_matrix((N * ns, nU)), E])
-        As2 = sp.hstack([Cs, sp.csc_matrix((N * ns, nU)), -E])
-        Ae = sp.hstack([sp.csc_matrix((N * ns, nX + nU)), E])
-        inf = np.full(N * ns, np.inf)
-        A = sp.vstack([Aeq, Ain, Ab, As1, As2, Ae], format="csc")
-        self.l = np.concatenate([np.zeros(nX), np.tile(c.u_min - m.u_eq, N), np.tile(c.w_min - c.C_bound @ m.x_eq, N),
-                                 np.tile(c.soft_min - c.C_soft @ m.x_eq, N), -inf, np.zeros(N * ns)])
-        self.u = np.concatenate([np.zeros(nX), np.tile(c.u_max - m.u_eq, N), np.tile(c.w_max - c.C_bound @ m.x_eq, N),
-                                 inf, np.tile(c.soft_max - c.C_soft @ m.x_eq, N), inf])
+        if nb:
+            blocks.append(sp.hstack([sp.kron(sel, c.C_bound), sp.csc_matrix((N * nb, nU + nE))]))
+            lo.append(np.tile(c.w_min - c.C_bound @ m.x_eq, N))
+            hi.append(np.tile(c.w_max - c.C_bound @ m.x_eq, N))
+        if ns:
+            Cs = sp.kron(sel, c.C_soft)
+            E = sp.eye(nE)
+            inf = np.full(nE, np.inf)
+            blocks += [sp.hstack([Cs, sp.csc_matrix((nE, nU)), E]), sp.hstack([Cs, sp.csc_matrix((nE, nU)), -E]),
+                       sp.hstack([sp.csc_matrix((nE, nX + nU)), E])]
+            lo += [np.tile(c.soft_min - c.C_soft @ m.x_eq, N), -inf, np.zeros(nE)]
+            hi += [inf, np.tile(c.soft_max - c.C_soft @ m.x_eq, N), inf]
+        A = sp.vstack(blocks, format="csc")
+        self.l = np.concatenate(lo)
+        self.u = np.concatenate(hi)
         self.u0_index = nX
         self.solver = osqp.OSQP()
         self.solver.setup(P, np.zeros(P.shape[0]), A, self.l, self.u, verbose=False)
