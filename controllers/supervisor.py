@@ -197,9 +197,11 @@ class Supervisor:
               np.where(m == Mode.BALANCE, bal, fallen))))
         cmd = np.clip(raw, -p.torque_limit, p.torque_limit)
         # rate limit after the switch: u = u_prev + clip(u − u_prev, ±r Δt)
-        limit = in_bal & (self.t_mode < st.rate_window_s)
+        # (inclusive of the step at t = rate_window_s: the window is judged on u_k − u_{k−1} up to it)
+        limit = in_bal & (self.t_mode < st.rate_window_s + 1.5 * dt)
         if np.any(limit):
-            du = np.clip(cmd - self.u_prev, -st.torque_rate_limit * dt, st.torque_rate_limit * dt)
+            step = st.torque_rate_limit * dt * (1 - 1e-9)      # strictly inside the limit despite rounding
+            du = np.clip(cmd - self.u_prev, -step, step)
             cmd = np.where(limit[:, None], self.u_prev + du, cmd)
         self.u_prev = cmd
         return SupervisorOutput(cmd, raw, new.copy(), bo.status, xb, V, rho, handover)

@@ -135,7 +135,7 @@ def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> Tiltu
     win = yaw_rate_window(v)
     # A vehicle without a usable window (it cannot lift off) still gets a law: it yaws at the
     # upper limit and the supervisor reports that it never arrives.
-    hi = win.hi if math.isfinite(win.hi) else win.limits.get("friction", 0.0)
+    hi = win.hi if win.hi is not None and math.isfinite(win.hi) else min(win.limits.values())
     w = settings.natural_frequency
     # θ̇_max = f M_z,max / H,  M_z,max = 2 τ_w,max d / r
     mz_max = 2 * v.motors.wheel.torque_limit * ci.d / ci.r
