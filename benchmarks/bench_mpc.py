@@ -28,23 +28,27 @@ def report(r) -> list[str]:
     lines = [f"MPC benchmark {r['date']}: {r['vehicle']}, horizon {r['horizon']}, {r['rate_hz']:.0f} Hz, "
              f"{r['steps']} closed-loop states, {r['cores']} cores (load {', '.join(f'{x:.1f}' for x in r['load_average'] or [])}), "
              f"osqp {r['osqp_version']}",
-             f"| solver | n, m | median µs | p99 µs | max µs | OSQP median µs | iterations median / p99 / max | fallbacks |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"| solver | n, m | median µs | p99 µs | max µs | CPU median / p99 µs | OSQP median µs | iterations median / p99 / max | fallbacks |",
+             "|---|---|---|---|---|---|---|---|---|"]
     rows = [(f"ours, {k}", v) for k, v in r["ours"].items()] + [("textbook sparse, OSQP defaults", r["textbook_sparse"])]
     for name, v in rows:
         w = v["wall"]
+        cpu = v["cpu"]
         lines.append(f"| {name} | {v['n']}, {v['m']} | {_us(w['median_s']):.1f} | {_us(w['p99_s']):.1f} | {_us(w['max_s']):.0f} | "
+                     f"{_us(cpu['median_s']):.1f} / {_us(cpu['p99_s']):.1f} | "
                      f"{_us(v['osqp_run_time']['median_s']):.1f} | {v['iterations_median']:.0f} / {v['iterations_p99']:.0f} / "
                      f"{v['iterations_max']} | {v.get('fallbacks', 0)} |")
     c = r.get("c")
     if c and "wall" in c:
         w = c["wall"]
         lines.append(f"| OSQP-generated C, condensed ({c['precision']}, {c['opt']}) | | {_us(w['median_s']):.1f} | "
-                     f"{_us(w['p99_s']):.1f} | {_us(w['max_s']):.0f} | | {c['iterations_median']:.0f} / - / {c['iterations_max']} | "
+                     f"{_us(w['p99_s']):.1f} | {_us(w['max_s']):.0f} | {_us(c['cpu']['median_s']):.1f} / {_us(c['cpu']['p99_s']):.1f} | "
+                     f"| {c['iterations_median']:.0f} / - / {c['iterations_max']} | "
                      f"{c['fallbacks']} |")
     elif c:
         lines.append(f"C code not timed: {c['error']}")
-    lines.append(f"ratio textbook / ours ({r['best']}): median {r['ratio_median']:.2f}x, p99 {r['ratio_p99']:.2f}x; "
+    lines.append(f"ratio textbook / ours ({r['best']}): median {r['ratio_median']:.2f}x, p99 {r['ratio_p99']:.2f}x "
+                 f"(CPU time p99 {r['ratio_cpu_p99']:.2f}x); "
                  f"goals: median <= {GOAL_MEDIAN_S * 1e6:.0f} µs, p99 <= {GOAL_P99_S * 1e6:.0f} µs (Python), "
                  f"C solve <= {GOAL_C_S * 1e6:.0f} µs")
     so = r["set_operating_point"]

@@ -9,11 +9,14 @@ x̃ = x − x_eq, ũ = u − u_eq:
 and solves, every control step, from the measured x̃_0,
 
     min   Σ_{k=0}^{N-1} [(x̃_k − r_k)ᵀ Q (x̃_k − r_k) + ũ_kᵀ R ũ_k] + (x̃_N − r_N)ᵀ P (x̃_N − r_N) + ρ ‖ε‖²
-    s.t.  u_min ≤ u_eq + ũ_k ≤ u_max                        k = 0..N−1   (motor torque)
-          w_min ≤ C_b (x_eq + x̃_k) ≤ w_max                  k = 1..N     (wheel speed, hard)
-          s_min ≤ C_s (x_eq + x̃_k) − ε ≤ s_max,  ε free,  k = 1..N   (tilt, soft)
+    s.t.  u_min ≤ u_eq + ũ_k ≤ u_max                        k = 0..N−1   (motor torques, hard)
+          w_min ≤ C_b (x_eq + x̃_k) ≤ w_max                  k ∈ 𝒦        (hard state bounds, if any)
+          s_min ≤ C_s (x_eq + x̃_k) − ε ≤ s_max,  ε free,  k ∈ 𝒦        (tilt and wheel speeds, soft)
 
-with P the solution of the discrete algebraic Riccati equation (DARE) and
+with 𝒦 = {1} ∪ {s, 2s, …} ∪ {N} the constrained steps (``constraint_stride`` s; all steps for
+s = 1) and the soft penalty ρ Σ_i w_i ε_i² (a weight per soft row, see :func:`balance_constraints`),
+
+P the solution of the discrete algebraic Riccati equation (DARE) and
 K = (R + BᵀPB)⁻¹BᵀPA, so that with no constraint active the first move is
 exactly the LQR's, u = u_eq − K (x − x_eq) (Mayne et al. 2000; Rawlings, Mayne
 & Diehl, *Model Predictive Control*, 2nd ed., §2.5).  The state constraints
@@ -39,7 +42,9 @@ Which one is faster, and the OSQP settings, were chosen by measurement
 
 Every step maps the measurement to the QP vectors by an affine map
 (q, l, u) = (q₀, l₀, u₀) + G x̃_0 (+ H r̄ for references), updates OSQP's vectors,
-warm-starts from the previous solution and checks the solver status.  Anything
+warm-starts (``WarmStart.SHIFTED``: the last plan moved one stage on, the LQR on
+the new last stage, the usual receding-horizon warm start; after a reset or a
+fallback: the LQR rollout from the measured state) and checks the solver status.  Anything
 but ``OSQP_SOLVED`` (``OSQP_SOLVED_INACCURATE`` only if allowed) — infeasible,
 iteration cap, time limit, non-finite numbers, an update error — hands the step
 to saturated LQR, u = clip(u_eq − K (x − x_eq), u_min, u_max); the fallback is

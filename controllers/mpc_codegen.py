@@ -11,6 +11,7 @@
 
       x̃_0 = x − x_eq
       l = l0 + G_l x̃_0,  u = u0 + G_u x̃_0  (rows ``b_rows``),  q = q0 + G_q x̃_0  (rows ``q_rows``)
+          + H_r (x_ref − x_eq)  (``step_ref``: a constant reference over the horizon)
       osqp_update_data_vec(q, l, u)            ← the parameter update
       cold (after init or a fallback): warm start from the LQR rollout ũ_k = −K x̃_k, y = 0
       osqp_solve;  status ∈ accepted?  u = clip(u_eq + z[u0 : u0 + nu], u_min, u_max)
@@ -132,6 +133,10 @@ void {prefix}init({prefix}state *s);
 /* One control step at the measured state x; writes u; returns info.fallback. */
 int {prefix}step({prefix}state *s, const OSQPFloat x[{PREFIX}NX], OSQPFloat u[{PREFIX}NU], {prefix}info *info);
 
+/* The same, tracking a constant absolute reference state xref over the horizon. */
+int {prefix}step_ref({prefix}state *s, const OSQPFloat x[{PREFIX}NX], const OSQPFloat xref[{PREFIX}NX],
+                     OSQPFloat u[{PREFIX}NU], {prefix}info *info);
+
 #endif
 """
 
@@ -236,12 +241,21 @@ void {prefix}init({prefix}state *s) {{
     osqp_cold_start(&{prefix}solver);
 }}
 
-int {prefix}step({prefix}state *s, const OSQPFloat x[NX], OSQPFloat u[NU], {prefix}info *info) {{
-    OSQPFloat dx[NX];
+static int step_impl({prefix}state *s, const OSQPFloat x[NX], const OSQPFloat *xref, OSQPFloat u[NU],
+                     {prefix}info *info) {{
+    OSQPFloat dx[NX], dr[NX];
     OSQPInt rc;
     int i, j, status, ok;
     OSQPSolver *solver = &{prefix}solver;
     for (i = 0; i < NX; ++i) dx[i] = x[i] - X_EQ[i];
+    /* q = q0 + Hr (xref - x_eq) (the reference term; Hr = Hq stacked over the horizon) */
+    for (i = 0; i < NX; ++i) dr[i] = xref ? xref[i] - X_EQ[i] : 0;
+    for (i = 0; i < NQP; ++i) {{
+        OSQPFloat a = Q0[i];
+        if (xref)
+            for (j = 0; j < NX; ++j) a += HR[i * NX + j] * dr[j];
+        s->q[i] = a;
+    }}
     /* the parameter update: l = l0 + Gl dx, u = u0 + Gu dx, q = q0 + Gq dx */
     for (i = 0; i < NB; ++i) {{
         OSQPFloat a = L0[B_ROWS[i]], b = UP0[B_ROWS[i]];
@@ -249,13 +263,14 @@ int {prefix}step({prefix}state *s, const OSQPFloat x[NX], OSQPFloat u[NU], {pref
         s->l[B_ROWS[i]] = a < -OSQP_INFTY ? -OSQP_INFTY : a;
         s->u[B_ROWS[i]] = b > OSQP_INFTY ? OSQP_INFTY : b;
     }}
+    /* ... + Gq dx on the rows that move with x0 */
     for (i = 0; i < NQR; ++i) {{
-        OSQPFloat a = Q0[Q_ROWS[i]];
+        OSQPFloat a = 0;
         for (j = 0; j < NX; ++j) a += GQ[i * NX + j] * dx[j];
-        s->q[Q_ROWS[i]] = a;
+        s->q[Q_ROWS[i]] += a;
     }}
     s->steps += 1;
-    rc = osqp_update_data_vec(solver, NQR ? s->q : OSQP_NULL, s->l, s->u);
+    rc = osqp_update_data_vec(solver, s->q, s->l, s->u);
     if (rc == 0 && s->cold) {{
         lqr_rollout(s, dx);
         rc = osqp_warm_start(solver, s->zw, s->yw);
@@ -289,6 +304,15 @@ int {prefix}step({prefix}state *s, const OSQPFloat x[NX], OSQPFloat u[NU], {pref
         osqp_cold_start(solver);
     }}
     return info->fallback;
+}}
+
+int {prefix}step({prefix}state *s, const OSQPFloat x[NX], OSQPFloat u[NU], {prefix}info *info) {{
+    return step_impl(s, x, OSQP_NULL, u, info);
+}}
+
+int {prefix}step_ref({prefix}state *s, const OSQPFloat x[NX], const OSQPFloat xref[NX], OSQPFloat u[NU],
+                     {prefix}info *info) {{
+    return step_impl(s, x, xref, u, info);
 }}
 """
 
@@ -328,6 +352,8 @@ def export_mpc_c(mpc: LinearMpc, out_dir, *, precision: str = "double", prefix: 
         _c_array("Q0", qp.q0, "OSQPFloat"), _c_array("L0", qp.l0, "OSQPFloat"), _c_array("UP0", qp.u0, "OSQPFloat"),
         _c_array("B_ROWS", qp.b_rows, "OSQPInt"), _c_array("GL", qp.Gl, "OSQPFloat"), _c_array("GU", qp.Gu, "OSQPFloat"),
         _c_array("Q_ROWS", qp.q_rows, "OSQPInt"), _c_array("GQ", qp.Gq, "OSQPFloat"),
+        # Hr = Hq [I; I; …; I]: a constant reference over the horizon
+        _c_array("HR", np.asarray(qp.Hq @ np.tile(np.eye(m.nx), (qp.horizon, 1))), "OSQPFloat"),
         _c_array("Z_PERM", z_perm, "OSQPInt"), _c_array("Y_PERM", y_perm, "OSQPInt"), _c_array("Y_LAST", y_last, "OSQPInt"),
     ])
     P = prefix.upper()
@@ -439,6 +465,11 @@ class CMpc:
         self._step = getattr(self._lib, f"{p}step")
         self._step.argtypes = [ctypes.POINTER(state), ctypes.POINTER(ft), ctypes.POINTER(ft), ctypes.POINTER(info)]
         self._step.restype = ctypes.c_int
+        self._step_ref = getattr(self._lib, f"{p}step_ref")
+        self._step_ref.argtypes = [ctypes.POINTER(state), ctypes.POINTER(ft), ctypes.POINTER(ft), ctypes.POINTER(ft),
+                                   ctypes.POINTER(info)]
+        self._step_ref.restype = ctypes.c_int
+        self._r = np.zeros(exp.nx, self._np)
         self._x = np.zeros(exp.nx, self._np)
         self._u = np.zeros(exp.nu, self._np)
         self._ft = ft
@@ -447,11 +478,17 @@ class CMpc:
     def reset(self) -> None:
         self._init(ctypes.byref(self._state))
 
-    def step(self, x) -> MpcStep:
+    def step(self, x, *, x_ref=None) -> MpcStep:
+        """One step at x; ``x_ref`` (nx,) a constant absolute reference (as LinearMpc.step)."""
         self._x[:] = np.asarray(x, float)
         P = ctypes.POINTER(self._ft)
-        self._step(ctypes.byref(self._state), self._x.ctypes.data_as(P), self._u.ctypes.data_as(P),
-                   ctypes.byref(self._info))
+        if x_ref is None:
+            self._step(ctypes.byref(self._state), self._x.ctypes.data_as(P), self._u.ctypes.data_as(P),
+                       ctypes.byref(self._info))
+        else:
+            self._r[:] = np.asarray(x_ref, float)
+            self._step_ref(ctypes.byref(self._state), self._x.ctypes.data_as(P), self._r.ctypes.data_as(P),
+                           self._u.ctypes.data_as(P), ctypes.byref(self._info))
         i = self._info
         try:
             status = SolverStatus(i.status)

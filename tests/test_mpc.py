@@ -17,7 +17,6 @@ saturated LQR cannot recover from) are in test_mpc_nonlinear below, kept short.
 from __future__ import annotations
 
 import logging
-import math
 
 import control as ct
 import numpy as np

@@ -43,14 +43,14 @@ def plant(model, x, u):
     return model.x_eq + model.A @ (x - model.x_eq) + model.B @ (u - model.u_eq)
 
 
-def compare(py, c, model, steps, drive="python"):
+def compare(py, c, model, steps, drive="python", x_ref=None):
     """Both controllers see the same states; the plant is driven by ``drive``'s command."""
     x = start(model)
     py.reset()
     c.reset()
     rows = []
     for _ in range(steps):
-        a, b = py.step(x), c.step(x)
+        a, b = py.step(x, x_ref=x_ref), c.step(x, x_ref=x_ref)
         rows.append((a, b))
         x = plant(model, x, a.u if drive == "python" else b.u)
     return rows
@@ -67,6 +67,19 @@ def test_c_double_equals_python(model, form, tmp_path):
         assert a.status is b.status and a.fallback == b.fallback and a.iterations == b.iterations
         np.testing.assert_allclose(b.u, a.u, rtol=1e-9, atol=1e-9 * 1.2)
     assert c.fallbacks == py.stats.fallbacks and c.steps == py.stats.steps == 300
+
+
+def test_c_reference_tracking_equals_python(model, tmp_path):
+    # a constant reference (as the balance block's braking reference): s shifted, a yaw rate
+    py = make(model)
+    c = CG.compile_mpc(py, tmp_path)
+    r = model.x_eq.copy()
+    r[model.state_index("s")] = 0.2
+    r[model.state_index("yaw_rate")] = 0.5
+    rows = compare(py, c, model, 200, x_ref=r)
+    for a, b in rows:
+        assert a.status is b.status and a.iterations == b.iterations
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-9, atol=1e-9 * 1.2)
 
 
 def test_c_float_within_tolerance(model, tmp_path):

@@ -19,13 +19,13 @@ warm start carried from step to step as it would be in the loop:
 * the OSQP-generated C code (controllers/mpc_codegen.py) in a compiled C loop timing each
   ``step`` (parameter update + solve) with ``clock_gettime(CLOCK_MONOTONIC)``.
 
-Wall-clock times are ``time.perf_counter_ns`` around each call; OSQP's own ``info.run_time``
-(update + solve inside C) is reported beside them.  The machine is shared, so the p99 and max
-include the scheduler's interruptions.
+Wall-clock times are ``time.perf_counter_ns`` around each call (C: ``CLOCK_MONOTONIC``); OSQP's own
+``info.run_time`` (update + solve inside C) is reported beside them.  The machine is shared by
+several agents, so the wall-clock p99 and max include the scheduler's preemptions; the thread's CPU
+time (``time.thread_time_ns``, C: ``CLOCK_THREAD_CPUTIME_ID``) is reported too, which leaves them out.
 """
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import tempfile
@@ -142,16 +142,19 @@ def stats(seconds) -> dict:
 def time_ours(mpc: M.LinearMpc, X) -> dict:
     mpc.reset()
     t = np.empty(len(X))
+    cpu = np.empty(len(X))
     run = np.empty(len(X))
     it = np.empty(len(X), int)
     for k, x in enumerate(X):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         st = mpc.step(x)
         t[k] = (time.perf_counter_ns() - t0) * 1e-9
+        cpu[k] = (time.thread_time_ns() - c0) * 1e-9
         run[k] = st.solve_time
         it[k] = st.iterations
     s = mpc.stats
-    return {"wall": stats(t), "osqp_run_time": stats(run), "iterations_median": float(np.median(it)),
+    return {"wall": stats(t), "cpu": stats(cpu), "osqp_run_time": stats(run), "iterations_median": float(np.median(it)),
             "iterations_p99": float(np.percentile(it, 99)), "iterations_max": int(it.max()),
             "fallbacks": s.fallbacks, "by_status": s.by_status, "n": mpc.qp.n, "m": mpc.qp.m,
             "nnz_P": int(mpc.qp.P.nnz), "nnz_A": int(mpc.qp.A.nnz), "settings": mpc.osqp_settings}
@@ -161,16 +164,19 @@ def time_textbook(base: TextbookMpc, X) -> dict:
     t = np.empty(len(X))
     run = np.empty(len(X))
     it = np.empty(len(X), int)
+    cpu = np.empty(len(X))
     status = {}
     for k, x in enumerate(X):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         _, res = base.step(x)
         t[k] = (time.perf_counter_ns() - t0) * 1e-9
+        cpu[k] = (time.thread_time_ns() - c0) * 1e-9
         run[k] = res.info.run_time
         it[k] = res.info.iter
         name = osqp.SolverStatus(res.info.status_val).name
         status[name] = status.get(name, 0) + 1
-    return {"wall": stats(t), "osqp_run_time": stats(run), "iterations_median": float(np.median(it)),
+    return {"wall": stats(t), "cpu": stats(cpu), "osqp_run_time": stats(run), "iterations_median": float(np.median(it)),
             "iterations_p99": float(np.percentile(it, 99)), "iterations_max": int(it.max()), "by_status": status,
             "n": base.n, "m": base.m}
 
@@ -181,9 +187,9 @@ _DRIVER = r"""
 #include <stdlib.h>
 #include <time.h>
 #include "{prefix}mpc.h"
-static long long now_ns(void) {{
+static long long now_ns(clockid_t c) {{
     struct timespec t;
-    clock_gettime(CLOCK_MONOTONIC, &t);
+    clock_gettime(c, &t);
     return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
 }}
 int main(int argc, char **argv) {{
@@ -200,13 +206,15 @@ int main(int argc, char **argv) {{
     if (!f || !g) return 3;
     {prefix}init(&s);
     for (k = 0; k < n; ++k) {{
-        long long t0, t1;
+        long long t0, t1, c0, c1;
         if (fread(xd, sizeof(double), {P}NX, f) != {P}NX) return 4;
         for (i = 0; i < {P}NX; ++i) x[i] = (OSQPFloat)xd[i];
-        t0 = now_ns();
+        c0 = now_ns(CLOCK_THREAD_CPUTIME_ID);
+        t0 = now_ns(CLOCK_MONOTONIC);
         {prefix}step(&s, x, u, &info);
-        t1 = now_ns();
-        fprintf(g, "%lld %d %d %ld\n", t1 - t0, info.status, info.fallback, info.iterations);
+        t1 = now_ns(CLOCK_MONOTONIC);
+        c1 = now_ns(CLOCK_THREAD_CPUTIME_ID);
+        fprintf(g, "%lld %d %d %ld %lld\n", t1 - t0, info.status, info.fallback, info.iterations, c1 - c0);
     }}
     fclose(f);
     fclose(g);
@@ -230,7 +238,7 @@ def time_c(mpc: M.LinearMpc, X, *, precision: str = "double", opt: str = "-O2") 
         out = tmp / "out.txt"
         subprocess.run([str(exe), str(xs), str(out), str(len(X))], check=True)
         rows = np.loadtxt(out, ndmin=2)
-    return {"wall": stats(rows[:, 0] * 1e-9), "fallbacks": int(rows[:, 2].sum()),
+    return {"wall": stats(rows[:, 0] * 1e-9), "cpu": stats(rows[:, 4] * 1e-9), "fallbacks": int(rows[:, 2].sum()),
             "iterations_median": float(np.median(rows[:, 3])), "iterations_max": int(rows[:, 3].max()),
             "precision": precision, "opt": opt}
 
@@ -266,6 +274,7 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     out["best"] = best
     out["ratio_median"] = out["textbook_sparse"]["wall"]["median_s"] / ours[best]["wall"]["median_s"]
     out["ratio_p99"] = out["textbook_sparse"]["wall"]["p99_s"] / ours[best]["wall"]["p99_s"]
+    out["ratio_cpu_p99"] = out["textbook_sparse"]["cpu"]["p99_s"] / ours[best]["cpu"]["p99_s"]
     out["set_operating_point"] = time_set_operating_point(balance_mpc(model, M.Formulation(best)))
     if with_c:
         from controllers.mpc_codegen import CodegenError
