@@ -1,6 +1,11 @@
 """Shared test helpers.  Campaign helpers: ``toy_campaign`` writes a small toy campaign TOML."""
 from __future__ import annotations
 
+import os
+
+# Small-matrix linear algebra: single-threaded OpenBLAS (see verification/cli.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import textwrap
 
 import pytest

@@ -7,6 +7,13 @@ stderr and exit code 2, with no traceback.
 """
 from __future__ import annotations
 
+import os
+
+# The suite's linear algebra is on small matrices (6-12 states, batched over trials): OpenBLAS's
+# threads only add contention there (measured 6-7x slower schedule design on 2 cores), so the
+# command line runs it single-threaded unless the user says otherwise.  Must precede numpy's import.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import importlib
 import sys
