@@ -45,14 +45,14 @@ the difference is set by when the contact and slip modes switch, not by the RK4 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import state as S
 from .checks import InputError, as_array
 from .generated import dynamics as dyn
-from .vehicle import Vehicle, load_vehicle
+from .vehicle import load_vehicle
 
 NP = len(dyn.PARAM_NAMES)
 _F = np.array([0, 1, 4, 5, 6, 7, 8])     # free speeds among the 9 (v, v_lat, Ω, θ̇, ω_f, ω_L, ω_R)
@@ -152,10 +152,10 @@ def _hull_free_interval(corners, r):
 class PlantModel:
     """Per-trial parameters of a batch of n plants (arrays with a leading trial axis).
 
-    ``p`` and ``corners`` are stored read-only: the parameter-only coefficients κ of the rolling
-    fast path (``dynamics.rolling_coefficients``) and the hull's bounding box are computed from them
-    once, here.  To change parameters build a new model (``dataclasses.replace``).  ``mu``,
-    ``tau_max`` and ``speed_max`` are read at every evaluation.
+    ``p``, ``corners``, ``tau_max`` and ``speed_max`` are validated and stored read-only: the
+    parameter-only coefficients κ of the rolling fast path (``dynamics.rolling_coefficients``), the
+    hull-free pitch interval and the transposed motor limits are derived from them once, here.  To
+    change them build a new model (``dataclasses.replace``).  ``mu`` is read at every evaluation.
     """
     p: np.ndarray            #: (n, NP) dynamics parameters (SI, order dynamics.PARAM_NAMES)
     mu: np.ndarray           #: (n,) friction coefficient
