@@ -15,7 +15,8 @@ same samples is kept beside it (``ours_cpu_median``), because on a shared machin
 also counts the time the scheduler gave to others.  The ratio is baseline median / ours median
 (how many times faster), from the same run.
 
-Rows implemented here:
+Registered from other modules: 3 (MPC solve, verification/bench_rows_mpc.py) and 5 (exported C
+controller step, verification/bench_rows_c.py).  Rows implemented here:
 
 1. plant throughput: :class:`plants.multibody.Plant` stepping a batch of 1, 100, 1,000 and 10,000
    trials (``Plant.step`` over a 2 ms control period = 4 RK4 substeps of 0.5 ms, the closed loop's
@@ -366,6 +367,7 @@ ROWS: list[tuple[int, Callable]] = [
 #: (row number, module, function name): rows that live in their own module; skipped if absent.
 OPTIONAL_ROWS: list[tuple[int, str, str]] = [
     (3, "verification.bench_rows_mpc", "bench_mpc_row"),
+    (5, "verification.bench_rows_c", "bench_c_row"),
 ]
 
 
