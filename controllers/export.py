@@ -320,10 +320,15 @@ _SUPERVISOR_DOCS = {
     "rest_dwell_s": ("s", "at rest this long before FALLEN -> LYING"),
     "tilt_timeout_s": ("s", "TILT_UP without a handover -> FALLEN"),
     "blend_s": ("s", "command blend into BALANCE, lambda = (t + dt)/blend_s"),
-    "rate_window_s": ("s", "rate limiting after the switch"),
+    "rate_window_s": ("s", "rate limiting after the switch (inclusive: while t < rate_window_s + 1.5 dt)"),
     "torque_rate_limit": ("N m/s", "per motor, within rate_window_s"),
     "brake_rate": ("rad/s^2", "yaw braking of the balance reference"),
 }
+
+
+#: the threshold each supervisor timer is compared with (Python: ``t_mode < rate_window_s + 1.5 dt``,
+#: the window inclusive of the step at t = rate_window_s); the others are compared with the setting itself
+_TIMER_THRESHOLDS = {"rate_window_s": lambda st, dt: st.rate_window_s + 1.5 * dt}
 
 
 def _supervisor_section(st: SupervisorSettings, dt: float) -> dict:
@@ -338,8 +343,9 @@ def _supervisor_section(st: SupervisorSettings, dt: float) -> dict:
         out[f.name] = _leaf(float(getattr(st, f.name)), unit, doc)
         if f.name.endswith("_s"):
             # the timer threshold as a step count (module docstring: Timers)
-            steps[f.name] = steps_to_reach(getattr(st, f.name), dt)
-            out[f.name[:-2] + "_steps"] = _leaf(steps[f.name], "steps", f"{f.name} as a step count")
+            thr = _TIMER_THRESHOLDS.get(f.name, lambda s_, d_: getattr(s_, f.name))(st, dt)
+            steps[f.name] = steps_to_reach(thr, dt)
+            out[f.name[:-2] + "_steps"] = _leaf(steps[f.name], "steps", f"{f.name} as a step count (threshold {thr!r} s)")
     out["step_cap"] = _leaf(max(steps.values()) + 1, "steps", "timer counters saturate here (beyond every threshold)")
     return out
 

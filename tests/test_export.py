@@ -117,7 +117,7 @@ def test_every_estimator_coefficient_is_exported_with_its_unit(design, tilt):
             continue
         assert got == value, name
         if idx is None or len(idx) == 1:
-            assert leaf["unit"] == unit or (idx is not None and leaf["unit"] == unit), (name, leaf["unit"], unit)
+            assert leaf["unit"] == unit, (name, leaf["unit"], unit)
         else:
             assert leaf["element_units"][idx[0]][idx[1]] == unit, name
 

@@ -133,7 +133,7 @@ def test_c_float_matches_python_within_stated_tolerance(replays, trial):
 
 
 def test_scripted_sequence_every_mode_and_guard(design, controllers, scripted):
-    block = sil.PythonBlock(design, n=2)
+    block = sil.PythonBlock(design, n=3)
     py = sil.replay_python(design, scripted, block=block)
     for prec, tol in (("double", DOUBLE_TOL), ("float", FLOAT_TOL)):
         c = sil.replay_c(controllers[prec], scripted)
@@ -143,6 +143,8 @@ def test_scripted_sequence_every_mode_and_guard(design, controllers, scripted):
     L, S, T, B, F = Mode.LYING, Mode.SPIN_UP, Mode.TILT_UP, Mode.BALANCE, Mode.FALLEN
     assert _modes(py, 0) == [L, S, T, B, F, L, S, T]        # rise, balance, fall, lie still, start again
     assert _modes(py, 1) == [L, S, T, F, L]                 # tilt-up timeout on the other side
+    assert _modes(py, 2) == [L, S, T, B, F]                 # runaway yaw rate while balancing
+    assert np.any(np.abs(c.command[py.mode[:, 2] == F, 2, :2]) > 0.1)   # the yaw brake acts
     # the fallback paths ran: the clipped accelerometer and gyro, the jolt
     fb = block.estimator.fallbacks
     assert fb["gyro_saturated"][0] > 0 and fb["accel_rejected"][0] > fb["gyro_saturated"][0]
@@ -172,10 +174,9 @@ def test_closed_loop_with_c_controller_passes_the_requirements(design, run):
     # stands up, hands over once, balances without falling
     assert m[1]["handover_count"] == 1 and m[1]["fell_in_balance"] == 0
     assert [md for _, md in mode_timeline(log, 1)] == [Mode.LYING, Mode.SPIN_UP, Mode.TILT_UP, Mode.BALANCE]
-    # every applicable margin >= 0.  The rate limiter holds |du|/T at the limit by construction, so the
-    # torque-rate margin is 0 up to rounding of (u_prev + du) - u_prev: allow 1e-12.
+    # every applicable margin >= 0 (the same requirements as the Python-controlled trial)
     for name, val in mg[1].items():
-        assert val is None or val >= -1e-12, (name, val)
+        assert val is None or val >= 0, (name, val)
     # the C-controlled trial and the Python-controlled one (same plant, same noise) agree
     assert mode_timeline(log, 0) == mode_timeline(log, 1)
     for name in mg[0]:

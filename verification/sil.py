@@ -297,14 +297,15 @@ def _smoothstep(t, t0, t1):
 
 
 def scripted_log(vehicle, *, seed: int = 0) -> SensorLog:
-    """Two scripted 10 s sensor sequences that drive the supervisor through every mode and guard.
+    """Three scripted 10 s sensor sequences that drive the supervisor through every mode and guard.
 
     Trial 0: lying at θ = +π/2 while the flywheel spins up over 1.5 s; from 2 s the body rises to the
     upright in 2.5 s while yawing at up to 5 rad/s (TILT_UP → BALANCE); balances; tips over at 6 s
     (BALANCE → FALLEN beyond 30°), lies still from 7.5 s (FALLEN → LYING → SPIN_UP → TILT_UP); a
     saturated gyro (3.00–3.02 s), a clipped accelerometer (2.5–2.6 s) and a 3 m/s² jolt (5.00–5.05 s,
     rejected) on the way.  Trial 1: lying on the other side (θ = −π/2) with the flywheel at speed,
-    never rises: TILT_UP times out (FALLEN), then LYING.
+    never rises: TILT_UP times out (FALLEN), then LYING.  Trial 2: rises as trial 0, then the yaw
+    rate runs away to 15 rad/s while upright (5–5.5 s: BALANCE → FALLEN by the runaway guard, yaw brake).
 
     The IMU reads the kinematics of a body turning about a fixed O: ω_b = (−Ω sinθ, θ̇, Ω cosθ) and
     f = g(−sinθ, 0, cosθ) + ω̇_b × p + ω_b × (ω_b × p), with white noise of the vehicle's densities
@@ -314,7 +315,7 @@ def scripted_log(vehicle, *, seed: int = 0) -> SensorLog:
     from plants.vehicle import load_vehicle
     v = load_vehicle(vehicle)
     dt = v.control_period
-    K, n = int(round(10.0 / dt)), 2
+    K, n = int(round(10.0 / dt)), 3
     t = (np.arange(K) + 1) * dt
     rng = np.random.default_rng(np.random.SeedSequence(seed))
     wf_nom = v.flywheel.nominal_speed
@@ -329,6 +330,9 @@ def scripted_log(vehicle, *, seed: int = 0) -> SensorLog:
     wf[:, 0] = wf_nom * _smoothstep(t, 0.0, 1.5)
     th[:, 1] = -half
     wf[:, 1] = wf_nom
+    th[:, 2] = half * (1 - _smoothstep(t, 2.0, 4.5))
+    om[:, 2] = om[:, 0] + 15.0 * _smoothstep(t, 5.0, 5.5)
+    wf[:, 2] = wf[:, 0]
     thd = np.gradient(th, dt, axis=0)
     thdd = np.gradient(thd, dt, axis=0)
     omd = np.gradient(om, dt, axis=0)

@@ -566,11 +566,13 @@ void tiltup_step(tiltup_state *s, const tiltup_sensor_input *in, tiltup_output *
     for (i = 0; i < NU; i++) {
         cmd[i] = clip(raw[i], -TILTUP_LAW_TORQUE_LIMIT[i], TILTUP_LAW_TORQUE_LIMIT[i]);
     }
-    /* rate limit after the switch: u = u_prev + clip(u - u_prev, +-r dt) */
+    /* rate limit after the switch: u = u_prev + clip(u - u_prev, +-r dt (1 - 1e-9)), strictly inside
+     * the limit despite rounding; the window includes the step at t = rate_window_s
+     * (TILTUP_SUPERVISOR_RATE_WINDOW_STEPS counts to rate_window_s + 1.5 dt, as the Python does) */
     if (in_bal && s->mode_steps < TILTUP_SUPERVISOR_RATE_WINDOW_STEPS) {
+        const tiltup_real step = TILTUP_SUPERVISOR_TORQUE_RATE_LIMIT * dt * (R(1.0) - R(1e-9));
         for (i = 0; i < NU; i++) {
-            tiltup_real du = clip(cmd[i] - s->u_prev[i], -TILTUP_SUPERVISOR_TORQUE_RATE_LIMIT * dt,
-                                  TILTUP_SUPERVISOR_TORQUE_RATE_LIMIT * dt);
+            tiltup_real du = clip(cmd[i] - s->u_prev[i], -step, step);
             cmd[i] = s->u_prev[i] + du;
         }
     }
