@@ -331,3 +331,23 @@ def test_plant_model_is_validated_and_its_parameters_read_only():
     for name in ("m_c", "m_f", "m_w"):
         p2[:, PARAM_NAMES.index(name)] *= 0.5
     assert not np.allclose(replace(model, p=p2).kappa[3], model.kappa[3])
+
+
+def test_rolling_core_is_backend_generic_casadi_equals_numpy():
+    """The fast-path core is plain arithmetic: evaluated on CasADi symbols it gives the numpy values."""
+    import casadi as ca
+    from plants.multibody import rhs_rolling, rolling_core
+    rng = np.random.default_rng(13)
+    model = PlantModel.from_vehicle(REF, 1, contact=NO_HULL)
+    x = _random_states(rng, model.p[0], 1, theta_range=(-0.8, 0.8))[0]
+    u = rng.uniform(-0.5, 0.5, size=3)
+    st, ct = ca.SX.sym("st"), ca.SX.sym("ct")
+    sp = [ca.SX.sym(f"s{i}") for i in range(7)]
+    tau = [ca.SX.sym(f"t{i}") for i in range(3)]
+    k = [float(c[0]) for c in model.kappa]
+    udot, contact = rolling_core(st, ct, sp, tau, k)
+    f = ca.Function("core", [st, ct, *sp, *tau], [ca.vertcat(*udot), ca.vertcat(*contact)])
+    xd, aux = rhs_rolling(x[None], u[None], model)
+    ud, cf = f(np.sin(x[S.THETA]), np.cos(x[S.THETA]), *x[S.V:], *aux.tau[0])   # the applied (saturated) torques
+    np.testing.assert_allclose(np.asarray(ud).ravel(), xd[0, S.V:], rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(cf).ravel()[:2], aux.normal[0], rtol=1e-12, atol=1e-9)
