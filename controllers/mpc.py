@@ -108,12 +108,12 @@ OSQP_SETTING_TYPES: dict[str, type] = {
 #: The controller's default OSQP settings, chosen by measurement (benchmarks/bench_mpc.py, README
 #: "MPC"): with the condensed QP and the shifted warm start, a fixed rho = 0.1 (no adaptive-rho
 #: refactorisations, which OSQP's vector-mode embedded C code cannot do) converged in a median of
-#: 1 iteration (p99 32, max 46) over a saturating closed-loop run, where rho = 1 needed p99 108 and
-#: rho = 10 hit the iteration cap; termination is checked every iteration (a warm start that is
-#: already optimal stops at once); 1e-3 tolerances; the iteration cap of 100 is the deterministic
-#: time budget (the embedded code has no clock) and anything that hits it falls back to LQR.
-#: time_limit = 1e10 s is OSQP's "none": a wall-clock limit would make simulations depend on the
-#: machine's load (and OSQP counts the setup time into the first solve's limit).
+#: 1 iteration (p99 6, max 82) over the benchmark's 5,000-state closed-loop run, where rho = 1
+#: needed p99 108 and rho = 10 hit the iteration cap; termination is checked every iteration (a
+#: warm start that is already optimal stops at once); 1e-3 tolerances; the iteration cap of 100 is
+#: the deterministic time budget (the embedded code has no clock) and anything that hits it falls
+#: back to LQR.  time_limit = 1e10 s is OSQP's "none": a wall-clock limit would make simulations
+#: depend on the machine's load (and OSQP counts the setup time into the first solve's limit).
 #: The sparse QP is scaled differently: there rho = 0.1 hit the cap on every step and rho = 10
 #: converged best (median 15 iterations), so its default rho is 10 (``default_osqp_settings``).
 DEFAULT_OSQP_SETTINGS: dict = {

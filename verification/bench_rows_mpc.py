@@ -278,10 +278,11 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     out["set_operating_point"] = time_set_operating_point(balance_mpc(model, M.Formulation(best)))
     if with_c:
         from controllers.mpc_codegen import CodegenError
-        try:
-            out["c"] = time_c(balance_mpc(model, M.Formulation.CONDENSED), X)
-        except (OSError, subprocess.CalledProcessError, CodegenError) as exc:   # no compiler: say so
-            out["c"] = {"error": str(exc).splitlines()[0]}
+        for key, prec in (("c", "double"), ("c_float", "float")):
+            try:
+                out[key] = time_c(balance_mpc(model, M.Formulation.CONDENSED), X, precision=prec)
+            except (OSError, subprocess.CalledProcessError, CodegenError) as exc:   # no compiler: say so
+                out[key] = {"error": str(exc).splitlines()[0]}
     return out
 
 
