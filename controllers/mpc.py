@@ -856,9 +856,7 @@ class MpcSettings:
                 _fail(src, f"mpc.{k}", table[k], f"unknown key (expected one of {', '.join(sorted(known))})")
         kw = {}
         for name in ("Q", "R"):
-            if name not in table:
-                _fail(src, f"mpc.{name}", None, 'missing (a list of diagonal weights, or "bryson")')
-            v = table[name]
+            v = table.get(name, "bryson")          # absent: Bryson's rule
             if isinstance(v, str):
                 if v != "bryson":
                     _fail(src, f"mpc.{name}", v, 'must be a list of numbers or "bryson"')
@@ -1049,6 +1047,9 @@ class LinearMpc:
         self._l0 = np.clip(qp.l0, -_INFTY, _INFTY)
         self._u0 = np.clip(qp.u0, -_INFTY, _INFTY)
         self._b_rows = _as_slice(qp.b_rows)
+        self._l0b = self._l0[self._b_rows].copy()
+        self._u0b = self._u0[self._b_rows].copy()
+        self._g_same = bool(np.array_equal(qp.Gl, qp.Gu))     # one matvec for both bounds
         self._q_rows = _as_slice(qp.q_rows)
         self._q_moves = bool(qp.q_rows.size)
         self._y0 = np.zeros(qp.m)
@@ -1136,8 +1137,9 @@ class LinearMpc:
         bs = self._b_rows
         # l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0 (only the rows that depend on x̃_0), within ±OSQP_INFTY
         # (np.maximum/np.minimum: np.clip costs ~10x more per call on these short vectors)
-        l[bs] = np.maximum(self._l0[bs] + qp.Gl @ dx, -_INFTY)
-        u[bs] = np.minimum(self._u0[bs] + qp.Gu @ dx, _INFTY)
+        g = qp.Gl @ dx
+        l[bs] = np.maximum(self._l0b + g, -_INFTY)
+        u[bs] = np.minimum(self._u0b + (g if self._g_same else qp.Gu @ dx), _INFTY)
         q = None
         if self._q_moves or x_ref is not None or self._has_ref:
             q = self._q
@@ -1242,3 +1244,5 @@ class LinearMpc:
         self._index(new)
         self._l[:] = self._l0
         self._u[:] = self._u0
+        # the last plan is in deviations from the old point: start the next solve from the LQR rollout
+        self._cold_start()

@@ -350,6 +350,22 @@ def test_settings_errors_name_field_and_value(table, match):
     assert str(e.value).startswith("design.toml: ")
 
 
+def test_settings_defaults_to_bryson_and_new_keys():
+    s = M.MpcSettings.from_dict({"horizon": 12, "bryson_state_max": list(BRYSON), "constraint_stride": 4,
+                                 "warm_start": "previous"}, "d.toml")
+    assert s.Q is None and s.R is None and s.constraint_stride == 4 and s.warm_start is M.WarmStart.PREVIOUS
+    with pytest.raises(M.MpcError, match=r"mpc\.constraint_stride = 13"):
+        M.MpcSettings.from_dict({"horizon": 12, "bryson_state_max": list(BRYSON), "constraint_stride": 13}, "d.toml")
+    with pytest.raises(M.MpcError, match=r"mpc\.warm_start = 'hot'"):
+        M.MpcSettings.from_dict({"bryson_state_max": list(BRYSON), "warm_start": "hot"}, "d.toml")
+
+
+def test_constrained_stages():
+    np.testing.assert_array_equal(M.constrained_stages(30, 3), [1, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30])
+    np.testing.assert_array_equal(M.constrained_stages(5, 1), [1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(M.constrained_stages(10, 4), [1, 4, 8, 10])
+
+
 def test_settings_round_trip_and_weight_lengths(model):
     s = M.MpcSettings.from_dict({"horizon": 20, "Q": "bryson", "R": "bryson", "bryson_state_max": list(BRYSON),
                                  "formulation": "condensed", "osqp": {"rho": 0.5, "max_iter": 50}}, "d.toml")
