@@ -400,9 +400,14 @@ def test_textbook_baseline_solves_the_same_problem(model):
         np.testing.assert_allclose(base.step(x)[0], mpc.step(x).u, atol=1e-6)
 
 
-def test_bench_row_shape():
+def test_bench_rows_shape():
+    from verification.bench import row_from_dict
     from verification.bench_rows_mpc import bench_mpc_row
-    r = bench_mpc_row(quick=True)
-    assert {"name", "ours_median_s", "ours_p99_s", "baseline_median_s", "ratio", "goal"} <= set(r)
-    assert r["ratio"] == pytest.approx(r["baseline_median_s"] / r["ours_median_s"])
-    assert 0 < r["ours_median_s"] <= r["ours_p99_s"]
+    rows = bench_mpc_row(quick=True)
+    assert len(rows) == 2
+    for r in rows:
+        assert {"name", "ours_median_s", "goal"} <= set(r)
+        row_from_dict(3, r)                                   # what tiltup bench does with it
+        if "ratio" in r:
+            assert r["ratio"] == pytest.approx(r["baseline_median_s"] / r["ours_median_s"])
+            assert 0 < r["ours_median_s"] <= r["ours_p99_s"]

@@ -26,6 +26,7 @@ time (``time.thread_time_ns``, C: ``CLOCK_THREAD_CPUTIME_ID``) is reported too, 
 """
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import tempfile
@@ -286,18 +287,38 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     return out
 
 
-def bench_mpc_row(quick: bool) -> dict:
-    """One ``tiltup bench`` row: our MPC (default formulation) vs the textbook sparse OSQP MPC."""
+def bench_mpc_row(quick: bool) -> list[dict]:
+    """``tiltup bench`` row 3: our MPC solve (default settings, Python API) against the textbook
+    sparse OSQP MPC over the same closed-loop states; and the OSQP-generated C solve (timed in C)."""
     steps = 500 if quick else 3000
     model = balance_model()
-    mpc = balance_mpc(model)
-    X = closed_loop_states(mpc, steps)
+    X = closed_loop_states(balance_mpc(model), steps)
     ours = time_ours(balance_mpc(model), X)
     base = time_textbook(TextbookMpc(balance_mpc(model, M.Formulation.SPARSE).qp), X)
-    return {"name": f"MPC solve (N = {HORIZON}, {1.0 / model.dt:.0f} Hz, Python API)",
-            "ours_median_s": ours["wall"]["median_s"], "ours_p99_s": ours["wall"]["p99_s"],
-            "baseline_median_s": base["wall"]["median_s"],
-            "ratio": base["wall"]["median_s"] / ours["wall"]["median_s"],
-            "goal": f"median <= {GOAL_MEDIAN_S * 1e6:.0f} us, p99 <= {GOAL_P99_S * 1e6:.0f} us",
-            "baseline": "textbook sparse OSQP MPC, OSQP default settings",
-            "fallbacks": ours["fallbacks"], "steps": steps}
+    w, b = ours["wall"], base["wall"]
+    rows = [{"name": f"MPC solve (N = {HORIZON}, {1.0 / model.dt:.0f} Hz, condensed, Python API)", "per": "solve",
+             "ours_median_s": w["median_s"], "ours_p99_s": w["p99_s"],
+             "baseline_median_s": b["median_s"], "baseline_p99_s": b["p99_s"],
+             "ratio": b["median_s"] / w["median_s"],
+             "goal": f"median <= {GOAL_MEDIAN_S * 1e6:.0f} us, p99 <= {GOAL_P99_S * 1e6:.0f} us",
+             "met": bool(w["median_s"] <= GOAL_MEDIAN_S and w["p99_s"] <= GOAL_P99_S),
+             "baseline": "textbook sparse OSQP MPC, OSQP default settings, same Python API",
+             "note": (f"iterations median {ours['iterations_median']:.0f}, p99 {ours['iterations_p99']:.0f}; "
+                      f"fallbacks {ours['fallbacks']} of {steps}; CPU p99 {ours['cpu']['p99_s'] * 1e6:.0f} us"),
+             "fallbacks": ours["fallbacks"], "steps": steps}]
+    from controllers.mpc_codegen import CodegenError
+    try:
+        c = time_c(balance_mpc(model), X)
+    except (OSError, subprocess.CalledProcessError, CodegenError) as exc:    # no compiler: say so
+        rows.append({"name": "MPC solve, OSQP-generated C", "per": "solve", "ours_median_s": math.nan,
+                     "goal": f"<= {GOAL_C_S * 1e6:.0f} us", "met": None, "note": f"not built: {str(exc).splitlines()[0]}"})
+        return rows
+    cw = c["wall"]
+    rows.append({"name": f"MPC solve, OSQP-generated C (double, {c['opt']}, timed in C)", "per": "solve",
+                 "ours_median_s": cw["median_s"], "ours_p99_s": cw["p99_s"],
+                 "baseline_median_s": w["median_s"], "baseline_p99_s": w["p99_s"],
+                 "ratio": w["median_s"] / cw["median_s"], "goal": f"<= {GOAL_C_S * 1e6:.0f} us",
+                 "met": bool(cw["median_s"] <= GOAL_C_S), "baseline": "the same MPC through OSQP's Python API",
+                 "note": f"fallbacks {c['fallbacks']} of {steps}; CPU p99 {c['cpu']['p99_s'] * 1e6:.0f} us",
+                 "steps": steps})
+    return rows
