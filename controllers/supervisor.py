@@ -83,7 +83,7 @@ class SupervisorSettings:
     blend_s: float = 0.15                        #: s, command blend into BALANCE
     rate_window_s: float = 0.2                   #: s, rate limiting after the switch
     torque_rate_limit: float = 20.0              #: N m/s per motor, within rate_window_s
-    brake_rate: float = 1.0                      #: rad/s², yaw braking in BALANCE
+    brake_rate: float = 0.4                      #: rad/s², yaw braking in BALANCE (its gyroscopic pitch moment H·Ω̇ leans the body)
 
     def __post_init__(self):
         if not isinstance(self.handover_rule, HandoverRule):

@@ -30,12 +30,25 @@ from .closed_loop import LoopSettings, Push
 from .metrics import trial_metrics
 from .system import ControllerKind, build_system, controller_design
 
-__all__ = ["simulate_trials"]
+__all__ = ["simulate_trials", "run_trials", "TrialRun"]
 
 _SERIES = ("theta", "theta_hat", "yaw_rate", "mode", "tau_left", "tau_right", "tau_flywheel")
 
 
 def simulate_trials(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialResult]:
+    run = run_trials(campaign, specs)
+    return run.results
+
+
+class TrialRun:
+    """The batched run behind :func:`simulate_trials`: the log, the results and the per-trial vehicles."""
+
+    def __init__(self, log, results, vehicles, supervisor):
+        self.log, self.results, self.vehicles, self.supervisor = log, results, vehicles, supervisor
+
+
+def run_trials(campaign: Campaign, specs: list[TrialSpec], *, supervisor: SupervisorSettings | None = None) -> TrialRun:
+    """Simulate ``specs`` of ``campaign`` in one batch (``supervisor`` overrides the campaign's settings)."""
     base = load_vehicle(campaign.vehicle)
     opts = campaign.options
     design = controller_design(base)
@@ -55,7 +68,7 @@ def simulate_trials(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialRes
     accel = np.stack([k(f"imu_bias.accel_{a}", 0.0) for a in "xyz"], axis=1)
     delay = np.rint(k("control.delay_samples", 0.0)).astype(np.int64)
     rule = HandoverRule(opts.get("handover_rule", HandoverRule.LYAPUNOV.value))
-    sup = SupervisorSettings(handover_rule=rule)
+    sup = SupervisorSettings(handover_rule=rule) if supervisor is None else supervisor
     loop = LoopSettings(duration=campaign.duration)
     system = build_system(design, n=n, model=model, controller=ControllerKind(campaign.controller.value),
                           supervisor=sup, loop=loop, delay_samples=delay,
@@ -81,7 +94,7 @@ def simulate_trials(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialRes
                       "tau_left": log.command[sl, i, 0], "tau_right": log.command[sl, i, 1],
                       "tau_flywheel": log.command[sl, i, 2]}
         out.append(TrialResult(spec.index, params[i], m, series))
-    return out
+    return TrialRun(log, out, vehicles, sup)
 
 
 def _rest(design) -> float:
