@@ -131,3 +131,20 @@ def test_export_files_and_bad_arguments(model, tmp_path):
         CG.export_mpc_c(py, tmp_path / "f", precision="half")
     with pytest.raises(CG.CodegenError, match="C identifier"):
         CG.export_mpc_c(py, tmp_path / "g", prefix="1bad-")
+
+
+def test_c_with_input_delay_states_equals_python(tmp_path):
+    # one sample of input delay: the state carries u_{k-1} (plants.linearise.add_input_delay)
+    m = M.DiscreteLinearModel.from_linearisation(linearise(VEH, None, delay_samples=1))
+    py = M.LinearMpc.for_vehicle(VEH, m, M.MpcSettings(horizon=30, bryson_state_max=BRYSON))
+    c = CG.compile_mpc(py, tmp_path)
+    assert c.exp.nx == 9
+    x = m.x_eq.copy()
+    x[m.state_index("theta")] = 0.25
+    py.reset()
+    c.reset()
+    for _ in range(100):
+        a, b = py.step(x), c.step(x)
+        assert a.status is b.status and a.iterations == b.iterations
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-9, atol=1e-9 * 1.2)
+        x = m.x_eq + m.A @ (x - m.x_eq) + m.B @ (a.u - m.u_eq)
