@@ -267,3 +267,24 @@ def test_paper_prototype_reports_that_it_cannot_stand_up():
     assert "Traceback" not in r.stderr
     assert "cannot lift off" in r.stdout and "eq. 24" in r.stdout
     assert "did not stand up" in r.stdout
+
+
+def test_reference_stands_up_and_balances_for_10_s_mpc(design):
+    from controllers.balance import SolverStatus
+    from verification.system import ControllerKind
+    system = build_system(design, n=1, controller=ControllerKind.MPC, loop=LoopSettings(duration=14.0))
+    x0 = resting_state("reference", flywheel_speed=NOMINAL_WF)[None]
+    log = system.run(x0, trial_generators(12, 1))
+    m = _metrics(log, 0)
+    assert [md for _, md in mode_timeline(log, 0)] == [Mode.LYING, Mode.SPIN_UP, Mode.TILT_UP, Mode.BALANCE]
+    assert m["handover_count"] == 1 and log.t[-1] - m["handover_time_s"] >= 10.0
+    after = log.t >= m["handover_time_s"]
+    assert np.max(np.abs(log.x[after, 0, S.THETA])) < math.radians(10)
+    assert np.all(np.abs(log.command[:, 0]) <= design.tiltup.torque_limit + 1e-12)
+    assert max(handover_details(log, 0)["jump_Nm"][:2]) <= 0.1 * 1.2
+    # every BALANCE step was an MPC solve (status logged per step; a fallback would be counted here)
+    st = log.status[after, 0]
+    assert np.all(st != SolverStatus.INACTIVE)
+    fallbacks = int(np.count_nonzero(st == SolverStatus.FALLBACK))
+    assert fallbacks == int(system.supervisor.balance.fallbacks[0])
+    assert fallbacks <= 0.01 * st.size

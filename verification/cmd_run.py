@@ -35,6 +35,9 @@ def add_parser(sub):
     p.add_argument("--flywheel-speed", type=float, default=0.0,
                    help="flywheel speed at the start, rad/s (default 0: spin up from rest)")
     p.add_argument("--plot", help="write θ, Ω, torques and modes on a shared time axis to this PNG")
+    p.add_argument("--campaign", help="replay one trial of this campaign (file or built-in name) exactly: "
+                                      "its drawn parameters and noise stream; --seed is then the root seed")
+    p.add_argument("--trial", type=int, help="trial index to replay (with --campaign)")
     p.set_defaults(func=run)
 
 
@@ -76,7 +79,61 @@ def plot_run(log, path, title=""):
     plt.close(fig)
 
 
+def _replay(args) -> int:
+    """Replay trial ``args.trial`` of ``args.campaign`` (the command a failing trial's report prints)."""
+    from .campaign import TrialSpec, load_campaign
+    from .metrics import handover_details, mode_timeline
+    from .requirements import margins, trial_passed
+    from .trial import run_trials
+    if args.trial is None or args.trial < 0:
+        raise InputError(f"--trial = {args.trial!r}: give the index (>= 0) of the trial to replay with --campaign")
+    c = load_campaign(args.campaign)
+    if c.vehicle != args.vehicle and args.vehicle != "reference":
+        raise InputError(f"{c.source}: vehicle = {c.vehicle!r}, but the command line names {args.vehicle!r}")
+    if args.trial >= c.trials:
+        raise InputError(f"--trial = {args.trial}: campaign {c.name!r} has {c.trials} trials (0..{c.trials - 1})")
+    run = run_trials(c, [TrialSpec(args.trial, args.seed)])
+    res, log = run.results[0], run.log
+    print(f"tiltup run: replay of trial {args.trial} of campaign {c.name!r} ({c.source}), root seed {args.seed}, "
+          f"{c.controller.value.upper()}, {c.duration:g} s")
+    print("parameters:")
+    for k, val in sorted(res.params.items()):
+        print(f"  {k:40s} {val:.6g}")
+    print("mode timeline:")
+    for t, m in mode_timeline(log, 0):
+        print(f"  {t:8.3f} s  {m.name}")
+    print("handover metrics:")
+    for k, val in res.metrics.items():
+        print(f"  {k:40s} {_fmt(k, val)}")
+    mg = margins(res.metrics, c.requirements)
+    print("requirement margins (≥ 0 met):")
+    for k, val in mg.items():
+        print(f"  {k:40s} {'n/a' if val is None else f'{val:+.4f}'}")
+    if args.plot:
+        _write_plot(log, args.plot, f"{c.name} trial {args.trial}")
+    ok = trial_passed(mg)
+    print(f"result: trial {'passes' if ok else 'FAILS'}")
+    return 0 if ok else 1
+
+
+def _write_plot(log, where, title):
+    path = Path(where)
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".png")
+    os.close(fd)
+    try:
+        plot_run(log, tmp, title=title)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    print(f"plot written to {path}")
+
+
 def run(args) -> int:
+    if args.campaign is not None:
+        return _replay(args)
+    if args.trial is not None:
+        raise InputError("--trial needs --campaign (the campaign whose trial to replay)")
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise InputError(f"--duration = {args.duration!r}: must be a finite number of seconds > 0")
     if args.delay < 0:
@@ -105,16 +162,7 @@ def run(args) -> int:
     for k, val in res.metrics.items():
         print(f"  {k:40s} {_fmt(k, val)}")
     if args.plot:
-        path = Path(args.plot)
-        fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".png")
-        os.close(fd)
-        try:
-            plot_run(res.log, tmp, title=f"{v.name}: {args.controller.upper()}, {args.handover} handover")
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        print(f"plot written to {path}")
+        _write_plot(res.log, args.plot, f"{v.name}: {args.controller.upper()}, {args.handover} handover")
     final_mode = Mode(int(res.log.mode[-1, 0]))
     ok = res.metrics["handover_count"] >= 1 and final_mode is Mode.BALANCE
     if ok:
