@@ -4,7 +4,7 @@ The generated solver and our C99 step are compiled with the system compiler (our
 -std=c99 -Wall -Wextra -Werror), loaded through ctypes and driven with the same closed-loop state
 sequence as the Python LinearMpc: the commands agree within 1e-9 relative in double (the same
 ADMM iterations in the same order: identical status and iteration counts), within a stated
-tolerance in float, and a failed solve falls back to the same saturated LQR in both.  Then the
+tolerance in float (1e-4 N m), and a failed solve falls back to the same saturated LQR in both.  Then the
 C controller alone closes the loop and meets the limits.
 """
 from __future__ import annotations
@@ -83,15 +83,17 @@ def test_c_reference_tracking_equals_python(model, tmp_path):
 
 
 def test_c_float_within_tolerance(model, tmp_path):
-    # float: ADMM in single precision reaches the same 1e-3 tolerance by a possibly different
-    # iterate, so the commands agree to the solver tolerance scale, not bit for bit.
+    # float: the same ADMM iterations in single precision; the commands agree to a stated
+    # tolerance, not bit for bit (a step where either falls back is compared by status only).
     py = make(model)
     c = CG.compile_mpc(py, tmp_path, precision="float")
     rows = compare(py, c, model, 300)
     both = [(a, b) for a, b in rows if not a.fallback and not b.fallback]
     assert len(both) > 250
     err = max(float(np.max(np.abs(a.u - b.u))) for a, b in both)
-    assert err <= 0.05, f"float C vs double Python: {err:.3g} N m"     # stated tolerance: 0.05 N m (4 % of 1.2 N m)
+    # stated tolerance: 1e-4 N m (measured 6e-6 N m over this run; single precision carries ~1e-7
+    # relative, amplified by the QP's conditioning)
+    assert err <= 1e-4, f"float C vs double Python: {err:.3g} N m"
 
 
 def test_c_fallback_equals_python_fallback(model, tmp_path):
