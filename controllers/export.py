@@ -283,6 +283,7 @@ _LAW_DOCS = {
     "yaw_rate_max": ("rad/s", "Omega_max"), "k_yaw": ("1/s", "yaw servo gain"),
     "k_yaw_i": ("1/s^2", "yaw servo integral gain"), "yaw_integral_limit": ("rad", "anti-windup bound"),
     "drift_gain": ("N m s/m", "common-mode damping of O's drift"),
+    "wheel_grip": ("N m", "wheel torque the floor takes without slipping; sizes rise_rate_max (design time only)"),
     "flywheel_gain": ("N m s/rad", "flywheel speed servo gain"),
     "flywheel_speed": ("rad/s", "nominal flywheel speed"),
     "torque_limit": ("N m", "motor torque limits (left, right, flywheel)"), "dt": ("s", "control period"),

@@ -16,7 +16,7 @@ a pendulum, it arrives slowly instead of swinging through the upright at several
 with k_v = 3ω_n, k_i = ω_n², so that near the target (θ̇_ref = −ω_n e) the loop is
 s³ + 3ω_n s² + 4ω_n² s + ω_n³ (poles −0.32ω_n and −1.34ω_n ± 1.16jω_n).  The rise rate is capped because a rising flywheel takes yaw momentum,
 d/dt(H cosθ) = −H sinθ θ̇, which the wheels must supply: θ̇_max = f · M_z,max / H with
-M_z,max = 2 τ_w,max d / r the largest yaw moment of the wheel motors and f a budget fraction
+M_z,max = 2 τ_grip d / r the largest yaw moment the wheels can put on the floor and f a budget fraction
 (the rest is left for the yaw servo).  The integral of the rate error removes the droop left by a
 model error in m g h (a heavier body, the drift-damping torque), which otherwise stalls the approach
 tens of degrees short of the upright; it stays near zero while the rise tracks θ̇_ref (so it does not
@@ -29,7 +29,12 @@ lifting branch H Ω > m g h):
 
 clamped to the usable window [0, Ω_max] (Ω_max from the friction and motor limits,
 plants.reduced.yaw_rate_window) and with |sinθ| floored at sin θ_floor, where the lift authority
-vanishes.  The yaw rate is servoed by the differential wheel torque τ_d = (τ_R − τ_L)/2 with a PI
+vanishes.  The rise-rate cap is sized on the grip the floor offers, τ_grip = f_μ μ (m_tot g / 2) r per wheel
+(nominal friction; the fraction f_μ covers the friction the firmware does not know and the lateral
+force that holds O): M_z,max = 2 τ_grip d / r.  A rise that demands more yaw moment than the grip
+slips a wheel, loses the yaw mid-rise and falls through the upright (seen in Monte Carlo trials
+with μ = 0.6 before this cap; the cap then was sized on the motor torque limit).
+The yaw rate is servoed by the differential wheel torque τ_d = (τ_R − τ_L)/2 with a PI
 loop on the yaw error plus the feed-forward of the yaw moment that the rising flywheel takes:
 
     M_z = J_z(θ) (k_Ω e + k_i ∫e) + d/dt(H cosθ) + J_z'(θ) θ̇ Ω,    τ_d = r M_z / (2 d)
@@ -75,7 +80,8 @@ class TiltupSettings:
     """Tuning of the tilt-up law (SI units)."""
     target_angle: float = math.radians(5.0)     #: rad, θ_t the approach aims at (inside the handover set)
     natural_frequency: float = 2.0              #: rad/s, ω_n of the shaped pitch approach (triple pole)
-    rise_budget: float = 0.4                    #: f: fraction of the wheels' yaw moment the rise may take
+    rise_budget: float = 0.5                    #: f: fraction of the wheels' yaw moment the rise may take
+    grip_fraction: float = 0.6                  #: f_μ: share of the nominal friction the wheel torques may use
     pitch_integral_limit: float = 1.5           #: rad, anti-windup bound of ∫(θ̇ − θ̇_ref) dt
     yaw_slew: float = 20.0                      #: rad/s², α: slew limit of the yaw-rate command
     sin_floor_angle: float = math.radians(3.0)  #: rad, |sinθ| floor where the gyroscopic lift vanishes
@@ -86,7 +92,7 @@ class TiltupSettings:
     flywheel_gain: float = 0.05                 #: N m per rad/s, flywheel speed servo
 
     def __post_init__(self):
-        for name in ("target_angle", "natural_frequency", "rise_budget", "pitch_integral_limit", "yaw_slew",
+        for name in ("target_angle", "natural_frequency", "rise_budget", "grip_fraction", "pitch_integral_limit", "yaw_slew",
                      "sin_floor_angle", "yaw_bandwidth",
                      "yaw_integral_limit", "flywheel_gain"):
             _finite_positive(name, getattr(self, name))
@@ -120,6 +126,7 @@ class TiltupParams:
     k_yaw_i: float              #: 1/s², k_Ω²/4 (critically damped PI)
     yaw_integral_limit: float   #: rad
     drift_gain: float           #: N m s/m
+    wheel_grip: float           #: N m, τ_grip: wheel torque the floor takes without slipping (sizes θ̇_max)
     flywheel_gain: float        #: N m s/rad
     flywheel_speed: float       #: rad/s, nominal ω_f
     torque_limit: np.ndarray    #: (3,) N m, (left, right, flywheel)
@@ -137,8 +144,10 @@ def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> Tiltu
     # upper limit and the supervisor reports that it never arrives.
     hi = win.hi if win.hi is not None and math.isfinite(win.hi) else min(win.limits.values())
     w = settings.natural_frequency
-    # θ̇_max = f M_z,max / H,  M_z,max = 2 τ_w,max d / r
-    mz_max = 2 * v.motors.wheel.torque_limit * ci.d / ci.r
+    # τ_grip = min(τ_w,max, f_μ μ (m_tot g / 2) r);  θ̇_max = f M_z,max / H,  M_z,max = 2 τ_grip d / r
+    grip = min(v.motors.wheel.torque_limit,
+               settings.grip_fraction * v.ground.friction * v.total_mass * v.gravity / 2 * ci.r)
+    mz_max = 2 * grip * ci.d / ci.r
     rise = settings.rise_budget * mz_max / (ci.I1p * v.flywheel.nominal_speed)
     return TiltupParams(J=ci.J, mgh=ci.mh * ci.g, c=ci.dI + ci.r * ci.mh, I_fly=ci.I1p,
                         J_yaw_lying=ci.J_yaw_lying, J_yaw_upright=J_up, r_over_2d=ci.r / (2 * ci.d),
@@ -147,7 +156,7 @@ def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> Tiltu
                         sin_floor=math.sin(settings.sin_floor_angle),
                         yaw_rate_max=settings.yaw_rate_margin * hi, k_yaw=settings.yaw_bandwidth,
                         k_yaw_i=settings.yaw_bandwidth ** 2 / 4, yaw_integral_limit=settings.yaw_integral_limit,
-                        drift_gain=settings.drift_gain, flywheel_gain=settings.flywheel_gain,
+                        drift_gain=settings.drift_gain, wheel_grip=grip, flywheel_gain=settings.flywheel_gain,
                         flywheel_speed=v.flywheel.nominal_speed,
                         torque_limit=np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit]),
                         dt=v.control_period)

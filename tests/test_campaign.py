@@ -190,7 +190,7 @@ GOOD = dict(handover_time_s=3.0, handover_count=1, mode_switches=1, chatter_coun
             max_abs_theta_2s_after_handover_rad=math.radians(5.0), fell_in_balance=0, command_jump_max_Nm=0.06,
             torque_limit_Nm=1.2, torque_rate_max_Nm_s=50.0, torque_rate_limit_Nm_s=100.0, saturated_time_s=0.025,
             settling_time_s=0.75, slip_in_balance_s=0.0, estimation_error_at_switch_rad=math.radians(0.25),
-            energy_J=3.0, peak_abs_theta_after_switch_rad=0.1)
+            energy_J=3.0, peak_abs_theta_after_switch_rad=0.1, simulation_diverged=0)
 
 
 def test_margins_closed_forms():
@@ -198,8 +198,11 @@ def test_margins_closed_forms():
     m = margins(GOOD, r)
     assert set(m) == set(REQUIREMENT_NAMES)
     expect = dict(handover_within=0.5, tilt_bound=0.5, command_jump=0.5, torque_rate=0.5, saturation=0.75,
-                  single_handover=1.0, settling=0.25, no_slip=1.0, estimation_error=0.75)
+                  single_handover=1.0, settling=0.25, no_slip=1.0, estimation_error=0.75, simulation_valid=1.0)
     assert m == pytest.approx(expect)
+    # a blown-up simulation fails outright, whatever else it reports
+    blown = margins(dict(GOOD, simulation_diverged=1), r)
+    assert blown["simulation_valid"] == -1.0 and not trial_passed(blown)
     assert trial_passed(m) and min_margin(m) == pytest.approx(0.25)
 
 

@@ -71,6 +71,7 @@ class PeriodTruth(NamedTuple):
     applied: np.ndarray                  #: (n, 3) N m, mean applied motor torque over the period
     power: np.ndarray                    #: (n,) W, mean Σ max(τ_i ω_i, 0) over the period
     flywheel_speed_measured: np.ndarray  #: (n,) rad/s
+    diverged: np.ndarray                 #: (n,) bool, the trial's integration blew up (frozen since)
 
 
 class PlantBlock:
@@ -102,6 +103,8 @@ class PlantBlock:
 
     def reset(self, x0, rngs) -> None:
         self.plant.reset(x0)
+        self.diverged = np.zeros(self.plant.model.n, bool)
+        self._frozen = self.plant.x.copy()
         self.imu.reset(rngs)
         # the encoder sub-count phase comes from the same per-trial streams, after the IMU's draws
         self.encoders.reset(self.plant.x[:, [S.WL_ANG, S.WR_ANG]], rngs)
@@ -114,7 +117,9 @@ class PlantBlock:
         power = np.zeros(n)
         samples = []
         for k in range(self.substeps):
+            x_prev = self.plant.x.copy() if not self.diverged.all() else None
             aux = self.plant.substep(command)
+            self._guard(x_prev)
             slipping |= ~self.plant.stick.all(axis=1)
             applied += aux.tau
             # mechanical power drawn by the motors, Σ max(τ ω, 0), at the start of the substep
@@ -126,7 +131,26 @@ class PlantBlock:
         x = self.plant.x
         counts = self.encoders.step(x[:, [S.WL_ANG, S.WR_ANG]])
         sample = average_samples(samples, counts)
-        return sample, PeriodTruth(x, slipping, applied / self.substeps, power / self.substeps, x[:, S.FW_SPEED].copy())
+        applied = np.where(self.diverged[:, None], 0.0, applied / self.substeps)
+        power = np.where(self.diverged, 0.0, power / self.substeps)
+        return sample, PeriodTruth(x, slipping, applied, power, x[:, S.FW_SPEED].copy(), self.diverged.copy())
+
+
+    def _guard(self, x_prev) -> None:
+        """A trial whose integration blew up (non-finite state) is frozen at its last finite pose, at
+        rest, and flagged: the batch goes on, and the trial is reported as a failed simulation, never
+        as a silent result (verification/metrics.py, requirement ``simulation_valid``)."""
+        x = self.plant.x
+        bad = ~np.all(np.isfinite(x), axis=1)
+        new = bad & ~self.diverged
+        if new.any():
+            frozen = x_prev[new].copy()
+            frozen[:, S.V:] = 0.0
+            self._frozen[new] = frozen
+            self.diverged |= new
+        if self.diverged.any():
+            x[self.diverged] = self._frozen[self.diverged]
+            self.plant.stick[self.diverged] = True
 
 
 class CommandDelay:
@@ -173,6 +197,7 @@ class LoopLog(NamedTuple):
     switched: np.ndarray     #: (K, n) bool, handover to BALANCE at step k
     power: np.ndarray        #: (K, n) W, mean mechanical motor power over period k
     pushed: np.ndarray       #: (K, n) bool, a push was applied at the start of period k
+    diverged: np.ndarray     #: (K, n) bool, the trial's integration has blown up (frozen since)
     dt: float                #: s, control period
 
     @property
@@ -200,7 +225,8 @@ class ClosedLoop:
                       mode=np.empty((K, n), np.int8), unclipped=np.empty((K, n, 3)), command=np.empty((K, n, 3)),
                       applied=np.empty((K, n, 3)), status=np.empty((K, n), np.int8), slipping=np.empty((K, n), bool),
                       lyapunov=np.empty((K, n)), level=np.empty((K, n)), switched=np.empty((K, n), bool),
-                      power=np.empty((K, n)), pushed=np.zeros((K, n), bool), dt=T)
+                      power=np.empty((K, n)), pushed=np.zeros((K, n), bool), diverged=np.empty((K, n), bool),
+                      dt=T)
         self.plant.reset(x0, rngs)
         self.estimator.reset(n, theta0=theta0)
         self.supervisor.reset(n)
@@ -233,4 +259,5 @@ class ClosedLoop:
             log.level[k] = out.level
             log.switched[k] = out.switched
             log.power[k] = truth.power
+            log.diverged[k] = truth.diverged
         return log

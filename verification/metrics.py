@@ -75,7 +75,8 @@ def trial_metrics(log: LoopLog, i: int, req: Requirements, *, torque_limit: floa
            "command_jump_max_Nm": None, "torque_limit_Nm": float(torque_limit), "torque_rate_max_Nm_s": None,
            "torque_rate_limit_Nm_s": float(torque_rate_limit), "saturated_time_s": None, "settling_time_s": None,
            "slip_in_balance_s": float(np.count_nonzero(in_bal & log.slipping[:, i]) * T),
-           "estimation_error_at_switch_rad": None, "energy_J": energy, "peak_abs_theta_after_switch_rad": None}
+           "estimation_error_at_switch_rad": None, "energy_J": energy, "peak_abs_theta_after_switch_rad": None,
+           "simulation_diverged": int(bool(log.diverged[-1, i]))}
     if handovers.size == 0:
         return out
     k = int(handovers[0])

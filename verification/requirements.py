@@ -30,6 +30,7 @@ settling               (settle_within_s − time after the handover until |θ| s
                        settle_band_rad)/settle_within_s;  −1 if it never settles
 no_slip                (slip_max_s − time slipping in BALANCE)/slip_max_s
 estimation_error       (estimation_error_max_rad − |θ̂ − θ| at the switch)/estimation_error_max_rad
+simulation_valid       +1 when the simulation stayed finite, −1 when it blew up (never a silent pass)
 =====================  ==========================================================================
 
 The windows and bands (``tilt_window_s``, ``torque_rate_window_s``,
@@ -65,6 +66,7 @@ METRICS = {
     "estimation_error_at_switch_rad": "rad, |θ̂ − θ| at the switch",
     "energy_J": "J, electrical/mechanical energy used (reported, not judged)",
     "peak_abs_theta_after_switch_rad": "rad, peak |θ| after the switch (reported, not judged)",
+    "simulation_diverged": "0/1, the trial's integration blew up (non-finite state): the run is invalid",
 }
 
 
@@ -182,6 +184,11 @@ def _m_slip(m, r):
     return _ratio(r.slip_max_s, _num(m, "slip_in_balance_s"))
 
 
+def _m_valid(m, r):
+    v = _num(m, "simulation_diverged")
+    return -1.0 if v is None or v > 0 else 1.0
+
+
 def _m_estimation(m, r):
     if not _handed_over(m):
         return None
@@ -204,6 +211,7 @@ REQUIREMENTS: tuple[Requirement, ...] = (
     Requirement("no_slip", lambda r: f"wheel slip in BALANCE ≤ {1000 * r.slip_max_s:g} ms", _m_slip),
     Requirement("estimation_error", lambda r: f"|θ̂ − θ| at the switch < {math.degrees(r.estimation_error_max_rad):g}°",
                 _m_estimation),
+    Requirement("simulation_valid", lambda r: "the trial's simulation stayed finite (a blown-up run fails)", _m_valid),
 )
 REQUIREMENT_NAMES = tuple(q.name for q in REQUIREMENTS)
 

@@ -95,7 +95,7 @@ def toy_oscillator(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialResu
         mt = {k: None for k in ("handover_time_s", "max_abs_theta_2s_after_handover_rad", "command_jump_max_Nm",
                                 "torque_rate_max_Nm_s", "settling_time_s", "estimation_error_at_switch_rad",
                                 "peak_abs_theta_after_switch_rad")}
-        mt.update(handover_count=0.0, mode_switches=0.0, chatter_count=0.0, fell_in_balance=0.0,
+        mt.update(handover_count=0.0, mode_switches=0.0, chatter_count=0.0, fell_in_balance=0.0, simulation_diverged=0.0,
                   torque_limit_Nm=float(tau_max[j]), torque_rate_limit_Nm_s=200.0, slip_in_balance_s=0.0)
         absu = np.abs(u[j])
         mt["saturated_time_s"] = float(np.count_nonzero(absu > tau_max[j]) * _DT)
@@ -146,7 +146,8 @@ def toy_bowl(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialResult]:
         # tilt margin = 1 − max|θ|/bound = 0.5 − 0.6·bump − 0.001|w|
         theta_max = bound * (0.5 + 0.6 * bump + 0.001 * abs(rng.standard_normal()))
         mt = dict(handover_time_s=2.0, handover_count=1.0, mode_switches=1.0, chatter_count=0.0,
-                  max_abs_theta_2s_after_handover_rad=theta_max, fell_in_balance=0.0, command_jump_max_Nm=0.01,
+                  max_abs_theta_2s_after_handover_rad=theta_max, fell_in_balance=0.0, simulation_diverged=0.0,
+                  command_jump_max_Nm=0.01,
                   torque_limit_Nm=1.2, torque_rate_max_Nm_s=10.0, torque_rate_limit_Nm_s=200.0,
                   saturated_time_s=0.0, settling_time_s=0.2, slip_in_balance_s=0.0,
                   estimation_error_at_switch_rad=0.001, energy_J=1.0, peak_abs_theta_after_switch_rad=theta_max)

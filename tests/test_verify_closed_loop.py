@@ -1,0 +1,118 @@
+"""Issue 8 on the real closed loop (a small campaign; the 60-trial quick campaign is `tiltup verify --quick`).
+
+* a trial's result does not depend on the batch it ran in (its own SeedSequence stream);
+* `tiltup verify` on the closed loop writes the report, and its verdict and failure list agree with an
+  independent recount of the margins from the stored trials;
+* `tiltup run --campaign … --trial i` replays trial i exactly.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from verification.campaign import TrialSpec, load_campaign
+from verification.requirements import margins, trial_passed
+from verification.trial import run_trials
+
+CAMPAIGN = """\
+name = "tiny"
+vehicle = "reference"
+controller = "lqr"
+trials = 3
+seed = 4242
+batch = 2
+duration = 5.0
+
+[uncertainty]
+"chassis.mass" = {{ dist = "normal", rel_sigma = 0.05 }}
+"ground.friction" = {{ dist = "uniform", low = 0.6, high = 1.0 }}
+"imu_bias.gyro_y" = {{ dist = "normal", sigma = 0.001 }}
+"control.delay_samples" = {{ dist = "choice", values = [0, 1] }}
+"push.impulse" = {{ dist = "uniform", low = 0.0, high = 0.2 }}
+"push.time_after_handover_s" = {{ dist = "uniform", low = 1.2, high = 1.5 }}
+
+[requirements]
+handover_within_s = 4.5
+tilt_window_s = 1.0
+
+[simulation]
+initial_flywheel_speed = 1047.2
+{extra}
+"""
+
+
+@pytest.fixture(scope="module")
+def campaign_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("camp") / "tiny.toml"
+    p.write_text(CAMPAIGN.format(extra=""))
+    return p
+
+
+@pytest.fixture(scope="module")
+def verified(campaign_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rep")
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", str(campaign_file), "--out", str(out),
+                        "--workers", "1"], capture_output=True, text=True, timeout=900)
+    return r, out
+
+
+def test_trial_result_does_not_depend_on_its_batch(campaign_file, verified):
+    c = load_campaign(campaign_file)
+    alone = run_trials(c, [TrialSpec(1, c.seed)]).results[0]
+    _, out = verified
+    import sqlite3
+    con = sqlite3.connect(out / "trials.sqlite")
+    stored = json.loads(con.execute("select metrics from trials where idx = 1").fetchone()[0])
+    # trial 1 ran in a batch with trial 0 under `verify`, alone here: identical to round-off
+    for k, v in alone.metrics.items():
+        if v is None:
+            assert stored[k] is None, k
+        else:
+            assert stored[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+
+
+def test_verify_report_agrees_with_an_independent_recount(campaign_file, verified):
+    r, out = verified
+    assert "Traceback" not in r.stderr
+    assert r.returncode in (0, 1), r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    import sqlite3
+    con = sqlite3.connect(out / "trials.sqlite")
+    c = load_campaign(campaign_file)
+    failed = []
+    for idx, metrics in con.execute("select idx, metrics from trials order by idx"):
+        m = margins(json.loads(metrics), c.requirements)
+        if not trial_passed(m):
+            failed.append(idx)
+    assert summary["trials"] == 3 and summary["failures"] == len(failed)
+    assert sorted(f["trial"] for f in summary["failing_seeds"]) == failed
+    assert all(f["root_seed"] == c.seed for f in summary["failing_seeds"])
+    for name in ("report.md", "report.html", "junit.xml"):
+        assert (out / name).stat().st_size > 0
+    # with 3 trials the failure-rate bound cannot be below 5 %: the campaign cannot claim to hold
+    assert summary["holds"] is False and r.returncode == 1
+
+
+def test_run_replays_a_campaign_trial_exactly(campaign_file, verified):
+    _, out = verified
+    import sqlite3
+    con = sqlite3.connect(out / "trials.sqlite")
+    stored = json.loads(con.execute("select metrics from trials where idx = 2").fetchone()[0])
+    c = load_campaign(campaign_file)
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "run", "--campaign", str(campaign_file),
+                        "--seed", str(c.seed), "--trial", "2"], capture_output=True, text=True, timeout=600)
+    assert r.returncode in (0, 1), r.stderr
+    ht = stored["handover_time_s"]
+    line = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("handover_time_s")][0]
+    if ht is None:
+        assert "n/a" in line
+    else:
+        assert float(line.split()[1]) == pytest.approx(ht, abs=5e-4)
+    bad = subprocess.run([sys.executable, "-m", "verification.cli", "run", "--campaign", str(campaign_file),
+                          "--trial", "99"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "--trial" in bad.stderr
