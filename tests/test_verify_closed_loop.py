@@ -116,3 +116,57 @@ def test_run_replays_a_campaign_trial_exactly(campaign_file, verified):
     bad = subprocess.run([sys.executable, "-m", "verification.cli", "run", "--campaign", str(campaign_file),
                           "--trial", "99"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "--trial" in bad.stderr
+
+
+BROKEN = """
+"supervisor.handover_rule" = "angle"
+"supervisor.switch_angle" = 0.5236     # hands over at 30°: deliberately broken
+"supervisor.fall_angle" = 0.8
+"""
+
+
+def test_a_broken_supervisor_fails_and_its_failing_seeds_replay(tmp_path):
+    camp = tmp_path / "broken.toml"
+    camp.write_text(CAMPAIGN.format(extra=BROKEN).replace("trials = 3", "trials = 2"))
+    out = tmp_path / "rep"
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", str(camp), "--out", str(out),
+                        "--workers", "1"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 1, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failures"] >= 1
+    assert summary["requirements"]["tilt_bound"]["failures"] >= 1
+    c = load_campaign(camp)
+    for f in summary["failing_seeds"]:
+        rr = subprocess.run([sys.executable, "-m", "verification.cli", "run", "--campaign", str(camp),
+                             "--seed", str(f["root_seed"]), "--trial", str(f["trial"])],
+                            capture_output=True, text=True, timeout=600)
+        assert rr.returncode == 1 and "result: trial FAILS" in rr.stdout, rr.stdout + rr.stderr
+        for name in f["failed"]:
+            line = [ln for ln in rr.stdout.splitlines() if ln.strip().startswith(name + " ")]
+            assert line and float(line[0].split()[1]) < 0
+
+
+def test_unknown_supervisor_setting_is_bad_input(tmp_path):
+    camp = tmp_path / "typo.toml"
+    camp.write_text(CAMPAIGN.format(extra='"supervisor.swtich_angle" = 0.2'))
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", str(camp), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "swtich_angle" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_reference_passes_the_quick_campaign(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", "--quick", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=3600)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert r.returncode == 0, (summary["requirements"], summary["failing_seeds"])
+    assert summary["trials"] >= 60 and summary["failures"] == 0
+
+
+@pytest.mark.slow
+def test_reference_passes_a_1000_trial_default_campaign(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", "default", "--trials", "1000",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=6 * 3600)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert r.returncode == 0, (summary["requirements"], summary["failing_seeds"])

@@ -56,6 +56,10 @@ def run(args) -> int:
             raise InputError(f"the closed-loop trial function {ref} is not available ({exc}); "
                              "name one with trial_fn in the campaign or --trial-fn MODULE:FUNC") from None
         raise
+    if ref == DEFAULT_TRIAL_FN:
+        # the closed loop's own options, checked before anything runs or is written
+        from .trial import supervisor_settings
+        supervisor_settings(campaign)
     out = Path(args.out) if args.out else Path("reports") / campaign.name
     db = Path(args.db) if args.db else out / "trials.sqlite"
     with TrialStore(db, fingerprint=fingerprint(campaign, ref)) as store:

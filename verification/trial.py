@@ -15,7 +15,9 @@ firmware would be.  Knobs:
   on the chassis along the heading, during BALANCE.
 
 ``[simulation]`` options: ``initial_flywheel_speed`` (rad/s, default 0: spin up from rest),
-``handover_rule`` ("lyapunov" | "angle"), ``series_every`` (store every k-th control step, default 10).
+``handover_rule`` ("lyapunov" | "angle"), ``series_every`` (store every k-th control step, default 10),
+and ``"supervisor.<field>"`` for any field of controllers.supervisor.SupervisorSettings (SI units),
+e.g. ``"supervisor.switch_angle" = 0.52`` to verify a deliberately different supervisor.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ import numpy as np
 
 from controllers.supervisor import HandoverRule, SupervisorSettings
 from plants import state as S
+from plants.checks import InputError
 from plants.multibody import PlantModel, rolling_state
 from plants.vehicle import load_vehicle
 from .campaign import Campaign, TrialResult, TrialSpec, apply_parameters, draw_trial, nominal_parameters
@@ -67,8 +70,7 @@ def run_trials(campaign: Campaign, specs: list[TrialSpec], *, supervisor: Superv
     gyro = np.stack([k(f"imu_bias.gyro_{a}", 0.0) for a in "xyz"], axis=1)
     accel = np.stack([k(f"imu_bias.accel_{a}", 0.0) for a in "xyz"], axis=1)
     delay = np.rint(k("control.delay_samples", 0.0)).astype(np.int64)
-    rule = HandoverRule(opts.get("handover_rule", HandoverRule.LYAPUNOV.value))
-    sup = SupervisorSettings(handover_rule=rule) if supervisor is None else supervisor
+    sup = supervisor_settings(campaign) if supervisor is None else supervisor
     loop = LoopSettings(duration=campaign.duration)
     system = build_system(design, n=n, model=model, controller=ControllerKind(campaign.controller.value),
                           supervisor=sup, loop=loop, delay_samples=delay,
@@ -95,6 +97,28 @@ def run_trials(campaign: Campaign, specs: list[TrialSpec], *, supervisor: Superv
                       "tau_flywheel": log.command[sl, i, 2]}
         out.append(TrialResult(spec.index, params[i], m, series))
     return TrialRun(log, out, vehicles, sup)
+
+
+def supervisor_settings(campaign: Campaign) -> SupervisorSettings:
+    """SupervisorSettings from the campaign's ``[simulation]`` table (module docstring)."""
+    import dataclasses
+    opts = campaign.options
+    names = {f.name for f in dataclasses.fields(SupervisorSettings)}
+    kw = {}
+    for key, val in opts.items():
+        if not key.startswith("supervisor."):
+            continue
+        name = key.split(".", 1)[1]
+        if name not in names:
+            raise InputError(f"{campaign.source}: simulation.\"{key}\" = {val!r}: not a supervisor setting "
+                             f"(one of {', '.join(sorted(names))})")
+        kw[name] = HandoverRule(val) if name == "handover_rule" else val
+    if "handover_rule" in opts:
+        kw.setdefault("handover_rule", HandoverRule(opts["handover_rule"]))
+    try:
+        return SupervisorSettings(**kw)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{campaign.source}: simulation: {exc}") from None
 
 
 def _rest(design) -> float:
