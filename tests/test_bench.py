@@ -25,7 +25,7 @@ def test_bench_quick_prints_every_registered_row(capsys):
         assert mine, f"row {k} not printed"
         if isinstance(fn, bench.Skipped):
             assert any("skipped" in ln for ln in mine)
-        if k in (1, 4):
+        if k in (1, 2, 4, 6):
             assert not any("FAILED" in ln for ln in mine), mine
     # Row 1: the four batch sizes and the hull case, each with a rate and (batch sizes) a ratio.
     row1 = [ln for ln in body if ln.split()[0] == "1"]
@@ -34,6 +34,15 @@ def test_bench_quick_prints_every_registered_row(capsys):
     assert any("hull" in ln for ln in row1)
     assert all("trial-steps/s" in ln for ln in row1)
     assert "solve_ivp" in out and "filterpy" in out
+    # Row 2: the three batch sizes against solve_ivp, the python-control case and its like-for-like case.
+    row2 = [re.split(r"\s{2,}", ln)[1] for ln in body if ln.split()[0] == "2"]
+    for case in ("from lying: 1 trial", "from lying: 30 trials batched", "from lying: 100 trials batched",
+                 "100 trials vs python-control", "true state, balancing: 100 trials batched"):
+        assert any(c.endswith(case) for c in row2), (case, row2)
+    assert "input_output_response" in out
+    # Row 6: 2 workers against 1, and the two runs stored the same per-trial metrics (not a timing).
+    assert any("2 workers" in ln for ln in body if ln.split()[0] == "6")
+    assert re.search(r"note \(row 6, .*per-trial metrics identical between the two runs", out)
 
 
 def test_bench_json_rows_and_stats_are_consistent(capsys):
@@ -90,3 +99,28 @@ def test_bad_rows_argument_is_one_line_exit_2(capsys):
     assert main(["bench", "--rows", "one"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--rows" in err[0] and "Traceback" not in err[0]
+
+
+def test_closed_loop_baselines_do_the_same_work():
+    """Row 2's baselines simulate the same system: the solve_ivp plant block in the same loop follows
+    the RK4 plant block, and python-control's nlsys closed loop follows the batched true-state LQR."""
+    from controllers.supervisor import Mode
+    from plants import state as S
+    from verification import bench_rows_loop as L
+    design = L._design(True)
+    # baseline A vs ours: 1.1 s from lying (hull contact; LYING, SPIN_UP, start of TILT_UP), same noise
+    _, _, log_a, nfev = L._baseline_a(design, 1.1)
+    _, _, log_o = L._ours_closed_loop(design, 1, 1.1, 1)
+    assert nfev > 0 and np.array_equal(log_a.mode, log_o.mode) and log_o.mode.max() == Mode.TILT_UP
+    # until a wheel first slips the two integrators agree to their tolerances ...
+    k = int(np.flatnonzero(log_o.slipping[:, 0] | log_a.slipping[:, 0])[0])
+    assert k > 400
+    np.testing.assert_allclose(log_a.x[:k], log_o.x[:k], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(log_a.command[:k], log_o.command[:k], atol=1e-6)                    # N m
+    # ... then the baseline sees the slip up to one period later (its stick flags change per period)
+    np.testing.assert_allclose(log_a.x[:, 0, S.THETA], log_o.x[:, 0, S.THETA], atol=3e-3)          # rad
+    # baseline B vs its like-for-like case: 0.2 s balancing from 3 deg (continuous vs 2 ms hold)
+    _, _, th_b, calls = L._baseline_b(design, 0.2)
+    _, _, th_o = L._ours_true_state_lqr(design, 2, 0.2, 1)
+    assert calls > 0 and abs(th_b - L.THETA_START) > 0.02          # it moved: the LQR pulled θ in
+    np.testing.assert_allclose(th_o, th_b, atol=2e-4)

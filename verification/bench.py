@@ -15,7 +15,8 @@ same samples is kept beside it (``ours_cpu_median``), because on a shared machin
 also counts the time the scheduler gave to others.  The ratio is baseline median / ours median
 (how many times faster), from the same run.
 
-Registered from other modules: 3 (MPC solve, verification/bench_rows_mpc.py) and 5 (exported C
+Registered from other modules: 2 and 6 (closed-loop trial, campaign with 1 and 2 workers,
+verification/bench_rows_loop.py), 3 (MPC solve, verification/bench_rows_mpc.py) and 5 (exported C
 controller step, verification/bench_rows_c.py).  Rows implemented here:
 
 1. plant throughput: :class:`plants.multibody.Plant` stepping a batch of 1, 100, 1,000 and 10,000
@@ -366,8 +367,10 @@ ROWS: list[tuple[int, Callable]] = [
 
 #: (row number, module, function name): rows that live in their own module; skipped if absent.
 OPTIONAL_ROWS: list[tuple[int, str, str]] = [
+    (2, "verification.bench_rows_loop", "closed_loop_row"),
     (3, "verification.bench_rows_mpc", "bench_mpc_row"),
     (5, "verification.bench_rows_c", "bench_c_row"),
+    (6, "verification.bench_rows_loop", "campaign_row"),
 ]
 
 
