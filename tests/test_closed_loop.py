@@ -272,7 +272,7 @@ def test_paper_prototype_reports_that_it_cannot_stand_up():
 def test_reference_stands_up_and_balances_for_10_s_mpc(design):
     from controllers.balance import SolverStatus
     from verification.system import ControllerKind
-    system = build_system(design, n=1, controller=ControllerKind.MPC, loop=LoopSettings(duration=14.0))
+    system = build_system(design, n=1, controller=ControllerKind.MPC, loop=LoopSettings(duration=15.0))
     x0 = resting_state("reference", flywheel_speed=NOMINAL_WF)[None]
     log = system.run(x0, trial_generators(12, 1))
     m = _metrics(log, 0)
