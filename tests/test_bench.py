@@ -124,3 +124,12 @@ def test_closed_loop_baselines_do_the_same_work():
     _, _, th_o = L._ours_true_state_lqr(design, 2, 0.2, 1)
     assert calls > 0 and abs(th_b - L.THETA_START) > 0.02          # it moved: the LQR pulled θ in
     np.testing.assert_allclose(th_o, th_b, atol=2e-4)
+
+
+def test_campaign_row_compares_metrics_per_trial():
+    from verification import bench_rows_loop as L
+    a = {0: {"x": 1.0, "y": math.nan, "z": None}, 1: {"x": 2.0, "y": 0.0, "z": 1.0}}
+    assert L._metric_differences(a, {i: dict(m) for i, m in a.items()}) == {}    # NaN = NaN, None = None
+    b = {0: dict(a[0]), 1: {"x": 2.0 + 1e-15, "y": 0.0, "z": None}}
+    assert L._metric_differences(a, b) == {1: ["x", "z"]}
+    assert L._metric_differences(a, {0: a[0]}) == {1: ["<missing>"]}

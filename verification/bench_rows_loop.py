@@ -439,22 +439,24 @@ def _timed_campaign(workers: int, trials: int, duration: float, batch: int, tmp:
     return out
 
 
-def _same_metrics(a: dict, b: dict) -> bool:
-    """Equal per-trial metrics (NaN equal to NaN, None to None)."""
-    if a.keys() != b.keys():
-        return False
-    for i in a:
-        ma, mb = a[i], b[i]
-        if ma.keys() != mb.keys():
-            return False
-        for k in ma:
-            x, y = ma[k], mb[k]
-            same = (x is None and y is None) or (x is not None and y is not None and
-                                                 (x == y or (isinstance(x, float) and isinstance(y, float)
-                                                             and math.isnan(x) and math.isnan(y))))
-            if not same:
-                return False
-    return True
+def _same(x, y) -> bool:
+    """Equal metric values (NaN equal to NaN, None to None)."""
+    if x is None or y is None:
+        return x is None and y is None
+    return x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))
+
+
+def _metric_differences(a: dict, b: dict) -> dict:
+    """{trial index: [metric keys that differ]} between two {index: metrics} maps (missing: ["<missing>"])."""
+    out = {}
+    for i in sorted(set(a) | set(b)):
+        if i not in a or i not in b:
+            out[i] = ["<missing>"]
+            continue
+        keys = sorted(k for k in set(a[i]) | set(b[i]) if not _same(a[i].get(k), b[i].get(k)))
+        if keys:
+            out[i] = keys
+    return out
 
 
 def campaign_row(quick: bool) -> BenchRow:
@@ -471,7 +473,11 @@ def campaign_row(quick: bool) -> BenchRow:
         one = _timed_campaign(1, trials, duration, batch, tmp, fn)
         two = _timed_campaign(2, trials, duration, batch, tmp, fn)
     identical_rows = one["rows"] == two["rows"]
-    same = _same_metrics(one["metrics"], two["metrics"])
+    diff = _metric_differences(one["metrics"], two["metrics"])
+    same = not diff
+    keys = sorted({k for ks in diff.values() for k in ks})
+    differ = "identical" if same else (f"DIFFER in {len(diff)} trial(s) (e.g. {min(diff)}; "
+                                       f"{', '.join(keys[:4])}{', ...' if len(keys) > 4 else ''})")
     speedup = one["wall_s"] / two["wall_s"]
     work = trials * duration                       # trial-seconds simulated
     design = (f"run_campaign {one['run_s']:.1f} s + design {one['design_s']:.1f} s inline / {two['run_s']:.1f} s "
@@ -479,10 +485,12 @@ def campaign_row(quick: bool) -> BenchRow:
               else f"trial function {fn} (no physics)")
     note = (f"{trials} trials x {duration:g} s, batch {batch} ({-(-trials // batch)} chunks); wall {one['wall_s']:.1f} s "
             f"/ {two['wall_s']:.1f} s (1 / 2 workers, fresh process to exit); per-trial metrics "
-            f"{'identical' if same else 'DIFFER'} between the two runs"
+            f"{differ} between the two runs"
             f"{' (stored rows byte-identical)' if identical_rows else ''}; {one['passed']}/{trials} passed; "
             f"load average {one['load']:.1f} / {two['load']:.1f} at the starts; "
-            f"CPU {one['cpu_s']:.1f} s / {two['cpu_s']:.1f} s (all processes); {design}")
+            f"CPU {one['cpu_s']:.1f} s / {two['cpu_s']:.1f} s (all processes; CPU1 / (CPU2 / 2) = "
+            f"{one['cpu_s'] / (two['cpu_s'] / 2):.2f}x, the speed-up two free cores would give if the chunks "
+            f"cost the same); {design}")
     return BenchRow(row=6, name=f"campaign end to end ({trials} x {duration:g} s{', toy trial' if quick else ''}), "
                                 f"2 workers", per="trial-second",
                     ours=Stats.of([two["wall_s"] / work]), baseline=Stats.of([one["wall_s"] / work]),
