@@ -439,6 +439,29 @@ def _timed_campaign(workers: int, trials: int, duration: float, batch: int, tmp:
     return out
 
 
+def _probe_work(iterations: int) -> float:
+    """s wall of a fixed numpy workload (elementwise ops on a (100, 13) array, like a batched rhs)."""
+    x = np.linspace(-1.0, 1.0, 1300).reshape(100, 13)
+    w0 = WALL()
+    for _ in range(iterations):
+        x = np.sin(x) * 1.0001 + 1e-3
+    return WALL() - w0
+
+
+def parallel_capacity(iterations: int = 40000) -> float:
+    """Cores' worth the machine gives two processes now: 2 × T(one alone) / T(each of two at once).
+
+    2.0 on two free cores, 1.0 when the others' load leaves the equivalent of one core.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
+        list(pool.map(_probe_work, [100, 100]))                     # start both workers, warm numpy
+        alone = pool.submit(_probe_work, iterations).result()
+        both = list(pool.map(_probe_work, [iterations, iterations]))
+    return 2.0 * alone / max(both)
+
+
 def _same(x, y) -> bool:
     """Equal metric values (NaN equal to NaN, None to None)."""
     if x is None or y is None:
@@ -471,6 +494,7 @@ def campaign_row(quick: bool) -> BenchRow:
     fn = TOY_TRIAL_FN if quick else DEFAULT_TRIAL_FN
     with tempfile.TemporaryDirectory(prefix="tiltup-bench-campaign-") as tmp:
         one = _timed_campaign(1, trials, duration, batch, tmp, fn)
+        capacity = parallel_capacity(10000 if quick else 40000)
         two = _timed_campaign(2, trials, duration, batch, tmp, fn)
     identical_rows = one["rows"] == two["rows"]
     diff = _metric_differences(one["metrics"], two["metrics"])
@@ -487,7 +511,8 @@ def campaign_row(quick: bool) -> BenchRow:
             f"/ {two['wall_s']:.1f} s (1 / 2 workers, fresh process to exit); per-trial metrics "
             f"{differ} between the two runs"
             f"{' (stored rows byte-identical)' if identical_rows else ''}; {one['passed']}/{trials} passed; "
-            f"load average {one['load']:.1f} / {two['load']:.1f} at the starts; "
+            f"load average {one['load']:.1f} / {two['load']:.1f} at the starts; the machine gave two processes "
+            f"{capacity:.2f} cores' worth between the runs (probe: 2 x T(one alone) / T(each of two at once)); "
             f"CPU {one['cpu_s']:.1f} s / {two['cpu_s']:.1f} s (all processes; CPU1 / (CPU2 / 2) = "
             f"{one['cpu_s'] / (two['cpu_s'] / 2):.2f}x, the speed-up two free cores would give if the chunks "
             f"cost the same); {design}")
