@@ -16,11 +16,13 @@ Phases.  The body starts lying at rest on its hull with the flywheel already at 
    with δ the corner's penetration, ż its vertical speed, k, c, v_ε the plant's contact settings,
    sp_w(a) = max(a, 0) + w log(1 + e^{−|a|/w}) a smooth max(a, 0) (w = 0.25 N) and σ a smooth
    step (δ₀ = 0.1 mm) for the plant's "only while penetrating"; the lying edge stays within 2 mm
-   of the floor, and phase 1 ends when every corner is off it.  A rigid contact (θ held, the normal
-   force a multiplier) was tried first: it misses the gyroscopic yaw moment H θ̇ of the body
-   rising by the spring's unloading (≈ 0.2° while the yaw spins up), and because the hull drag
-   falls as the gyroscopic lift unloads the hull, the yaw rate is open-loop unstable while lying
-   (∂Ω̇/∂Ω ≈ +18 1/s at Ω = 1–2 rad/s): a 5 % model error put the open-loop replay 1 rad/s off.
+   of the floor, and phase 1 ends when every corner is off it.  The rest pose is that of the
+   plant (plants.scenario.resting_state, the springs compressed).  A rigid contact (θ held at the
+   touch angle, the normal force a multiplier) was tried first and dropped: at the same state its
+   Ω̇ was ~5 % off the plant's (the spring's unloading moves the body by ≈ 0.2°, and that pitch
+   rate couples into the yaw through the flywheel's momentum), and while lying the yaw rate is
+   open-loop unstable (the hull drag falls as the gyroscopic lift unloads the hull: ∂Ω̇/∂Ω ≈
+   +18 1/s at Ω = 1–2 rad/s), so the open-loop replay ended 1.2 rad/s off after 0.2 s.
 2. *Rising* (N₂ intervals, T₂ free).  Free rolling without hull contact; no hull corner below the
    floor at any node, and at the junction all corners are off the floor.
 
@@ -36,8 +38,9 @@ piecewise constant on the grid (the zero-order hold of the plant's ``step``); ea
 integrated by classic RK4, the plant's integrator, with M substeps (M from the phase's maximum
 duration and ``lying_substep`` / ``rising_substep``).
 
-Constraints (at every node, and the wheel contact forces at both ends of every interval with
-that interval's torque):
+Constraints (at every node; the wheel contact forces at every RK4 substep and interval end with
+that interval's torque, because after a torque step the hull unloads within milliseconds and the
+wheel forces with it: checked only at the interval ends, the replay slipped in mid-interval):
     |τ_i| ≤ τ_max,i                              motor torque limits
     |ω_L|, |ω_R| ≤ s ω_w,max,  |ω_f| ≤ s ω_f,max   motor speed limits (s = ``speed_margin`` keeps the
                                                  plant's torque taper, the last 5 %, out of use)
@@ -60,7 +63,11 @@ makes the singular arcs unique.  The final time is free within the phase bounds 
 
 Initial guess: the paper's constant-yaw-rate tilt-up, Ω* from the reduced model
 (plants.reduced.analyse: the middle of the usable window), run through the same phase dynamics
-with the wheel motors as speed servos (the plant's servo gains) until lift-off and θ ≤ θ_s.
+with the wheel motors as speed servos (the plant's servo gains, the wheel torques scaled into the
+friction cone) until lift-off and θ ≤ θ_s.  ENERGY starts from the TIME solution (primal and
+dual): from the servo guess it strayed into hovering on the hull edge and stalled.  Hessian: for
+TIME ipopt's L-BFGS (measured: the same optimum in ~150 iterations and ~5 s, against ~30 s with
+the exact Hessian), for ENERGY the exact one (L-BFGS hit 500 iterations).
 
 A solver failure (infeasible, iteration or time cap, restoration failure) is not an exception:
 the result carries ipopt's ``status`` and ``success = False``, with the last iterate for
@@ -121,10 +128,10 @@ class Objective(enum.Enum):
 @dataclass(frozen=True)
 class OptimiserSettings:
     """Grid, bounds, margins and solver options of :func:`optimise_tiltup` (SI units)."""
-    lying_intervals: int = 12            #: N₁, shooting intervals lying on the hull
+    lying_intervals: int = 16            #: N₁, shooting intervals lying on the hull
     rising_intervals: int = 24           #: N₂, shooting intervals of the rise
-    lying_substep: float = 4.0e-3        #: s, longest RK4 substep lying (hull spring: eigenvalues to −210 1/s)
-    rising_substep: float = 1.5e-2       #: s, longest RK4 substep rising (nutation ≈ 25 rad/s)
+    lying_substep: float = 8.0e-3        #: s, longest RK4 substep lying (hull spring: eigenvalues to −210 1/s)
+    rising_substep: float = 1.25e-2      #: s, longest RK4 substep rising (nutation ≈ 25 rad/s)
     lying_time_max: float = 1.2          #: s, upper bound on T₁
     rising_time_max: float = 2.0         #: s, upper bound on T₂
     phase_time_min: float = 0.02         #: s, lower bound on T₁ and T₂
@@ -143,6 +150,7 @@ class OptimiserSettings:
     tol: float = 1.0e-6                  #: ipopt tolerance
     acceptable_tol: float = 1.0e-4       #: ipopt acceptable tolerance (status Solved_To_Acceptable_Level)
     mu_strategy: str = "adaptive"        #: ipopt barrier update, "adaptive" or "monotone"
+    hessian: str = "auto"                #: "limited-memory" (L-BFGS), "exact", or "auto": L-BFGS for TIME, exact for ENERGY
     max_cpu_time: float = 300.0          #: s, ipopt CPU-time cap
     print_level: int = 0                 #: ipopt print level (0 silent … 12)
     contact: ContactSettings = field(default_factory=ContactSettings)   #: hull k, c, v_ε (the plant's)
@@ -160,6 +168,8 @@ class OptimiserSettings:
             val = getattr(self, name)
             if isinstance(val, bool) or not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise InputError(f"OptimiserSettings.{name} = {val!r}: must be finite and > 0")
+        if self.hessian not in ("auto", "exact", "limited-memory"):
+            raise InputError(f"OptimiserSettings.hessian = {self.hessian!r}: must be auto, exact or limited-memory")
         if self.mu_strategy not in ("monotone", "adaptive"):
             raise InputError(f"OptimiserSettings.mu_strategy = {self.mu_strategy!r}: must be monotone or adaptive")
         if not (isinstance(self.torque_weight, (int, float)) and math.isfinite(self.torque_weight)
@@ -360,18 +370,19 @@ class TiltupTrajectory:
     phase: np.ndarray
     objective_value: float         #: s (TIME) or J (ENERGY), including the regulariser
     lying_time: float              #: s, T₁, the end of phase 1
-    liftoff_time: float            #: s, first node with every hull corner off the floor
+    liftoff_time: float            #: s, first node with every hull corner off the floor (nan: never)
     spin_up_time: float            #: s, analytic phase 0 before t = 0, I'₁ ω_f0 / τ_f,max
     spin_up_energy: float          #: J, ½ I'₁ ω_f0²
     energy: float                  #: J, ∫ Σ max(0, τ_i ω_i) dt over phases 1–2 (exact positive part)
     torque_squared: float          #: N² m² s, ∫ Σ τ_i² dt
     max_torque_use: float          #: max |τ_i| / τ_max,i
     max_speed_use: float           #: max |ω_i| / ω_max,i at the nodes
-    max_friction_use: float        #: max √(λ_x² + (λ_y/2)²) / (μ N) over wheels, interval ends
-    min_normal_load: float         #: N, smallest wheel normal load at the interval ends
+    max_friction_use: float        #: max √(λ_x² + (λ_y/2)²) / (μ N) over wheels, RK4 substeps and nodes
+    min_normal_load: float         #: N, smallest wheel normal load there
     min_hull_clearance: float      #: m, lowest hull corner height over the rising nodes
     constraint_violation: float    #: ipopt's primal infeasibility at the returned iterate
-    solve_time: float              #: s, wall time of the solve
+    solve_time: float              #: s, wall time of the solve(s)
+    initial_guess: str = ""        #: where the solve started
     settings: dict = field(default_factory=dict)   #: OptimiserSettings.to_json() used
 
     # --- derived figures -------------------------------------------------------------------
@@ -419,9 +430,22 @@ class TiltupTrajectory:
 
     @property
     def liftoff_yaw_rate(self) -> float:
-        """rad/s, Ω at the lift-off node (``liftoff_time``)."""
+        """rad/s, Ω at the lift-off node (``liftoff_time``; nan if the hull never leaves the floor)."""
+        if not math.isfinite(self.liftoff_time):
+            return math.nan
         k = int(np.argmin(np.abs(self.t - self.liftoff_time)))
         return float(self.x[k, S.YAW_RATE])
+
+    @property
+    def time_bounds_active(self) -> tuple[str, ...]:
+        """Names of the phase-duration upper bounds that the solution sits on (the optimum may lie
+        beyond them: e.g. ENERGY keeps falling with a longer rise when braking is free)."""
+        out = []
+        for name, T in (("lying_time_max", self.lying_time), ("rising_time_max", self.final_time - self.lying_time)):
+            bound = self.settings.get(name)
+            if isinstance(bound, (int, float)) and T >= bound * (1 - 1e-6):
+                out.append(name)
+        return tuple(out)
 
     def summary(self) -> dict:
         """Scalars for printing and JSON (SI units)."""
@@ -431,7 +455,8 @@ class TiltupTrajectory:
                "final_yaw_rate": self.final_yaw_rate, "final_forward_speed": float(self.x[-1, S.V]),
                "peak_yaw_rate": self.peak_yaw_rate, "mean_yaw_rate": self.mean_yaw_rate,
                "liftoff_yaw_rate": self.liftoff_yaw_rate,
-               "peak_wheel_speed": self.peak_wheel_speed, "mean_wheel_speed": self.mean_wheel_speed}
+               "peak_wheel_speed": self.peak_wheel_speed, "mean_wheel_speed": self.mean_wheel_speed,
+               "initial_guess": self.initial_guess, "time_bounds_active": list(self.time_bounds_active)}
         out.update({k: float(getattr(self, k)) for k in _SCALARS})
         return out
 
@@ -464,19 +489,22 @@ class TiltupTrajectory:
                 "status": self.status, "success": self.success, "iterations": self.iterations,
                 "state_names": list(S.STATE_NAMES), "state_units": list(S.STATE_UNITS),
                 "input_names": list(S.INPUT_NAMES), "input_units": list(S.INPUT_UNITS),
-                **{k: float(getattr(self, k)) for k in _SCALARS}, "settings": self.settings}
+                **{k: _finite_or_none(getattr(self, k)) for k in _SCALARS}, "initial_guess": self.initial_guess,
+                "settings": self.settings}
 
     def to_json(self, path) -> Path:
         """Write the trajectory as JSON (atomic); returns the path."""
         data = self._meta() | {"t": self.t.tolist(), "x": self.x.tolist(), "u": self.u.tolist(),
                                "phase": self.phase.astype(int).tolist()}
-        return _atomic(path, lambda p: Path(p).write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8"))
+        text = json.dumps(data, indent=1, allow_nan=False) + "\n"
+        return _atomic(path, lambda p: Path(p).write_text(text, encoding="utf-8"))
 
     def to_npz(self, path) -> Path:
         """Write the trajectory as .npz (arrays + a JSON ``meta`` string; atomic); returns the path."""
         def write(p):
             with open(p, "wb") as fh:
-                np.savez(fh, t=self.t, x=self.x, u=self.u, phase=self.phase, meta=json.dumps(self._meta()))
+                np.savez(fh, t=self.t, x=self.x, u=self.u, phase=self.phase,
+                         meta=json.dumps(self._meta(), allow_nan=False))
         return _atomic(path, write)
 
     @classmethod
@@ -539,7 +567,10 @@ class TiltupTrajectory:
         if kw["objective"] not in {o.value for o in Objective}:
             raise TrajectoryError(f"{src}: objective = {kw['objective']!r}: must be time or energy")
         for k in _SCALARS:
-            val = meta.get(k)
+            val = meta.get(k, "missing")
+            if val is None:                     # written for nan / inf (strict JSON has neither)
+                kw[k] = math.nan
+                continue
             if isinstance(val, bool) or not isinstance(val, (int, float)):
                 raise TrajectoryError(f"{src}: {k} = {val!r}: must be a number")
             kw[k] = float(val)
@@ -547,7 +578,15 @@ class TiltupTrajectory:
             a.setflags(write=False)
         ph = ph.astype(int)
         ph.setflags(write=False)
-        return cls(t=t, x=x, u=u, phase=ph, settings=dict(meta.get("settings") or {}), **kw)
+        guess = meta.get("initial_guess", "")
+        if not isinstance(guess, str):
+            raise TrajectoryError(f"{src}: initial_guess = {guess!r}: must be a string")
+        return cls(t=t, x=x, u=u, phase=ph, initial_guess=guess, settings=dict(meta.get("settings") or {}), **kw)
+
+
+def _finite_or_none(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def _atomic(path, write) -> Path:
@@ -660,11 +699,14 @@ def _smooth_pos(p, eps):
 
 
 def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
-                    settings: OptimiserSettings = OptimiserSettings()) -> TiltupTrajectory:
+                    settings: OptimiserSettings = OptimiserSettings(),
+                    initial: "TiltupTrajectory | None" = None) -> TiltupTrajectory:
     """Optimise the tilt-up of ``vehicle`` (preset name, path or Vehicle) from lying at rest.
 
-    Returns a :class:`TiltupTrajectory`; check ``success`` and ``status`` (a failed solve is a
-    result, not an exception).  Bad arguments raise InputError.
+    ``initial``: a trajectory to start from (resampled onto this grid); by default the constant-Ω
+    servo guess, and for ENERGY the time-optimal solution found from it first.  Returns a
+    :class:`TiltupTrajectory`; check ``success`` and ``status`` (a failed solve is a result, not an
+    exception).  Bad arguments raise InputError.
     """
     v = load_vehicle(vehicle)
     try:
@@ -673,6 +715,8 @@ def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
         raise InputError(f"objective = {objective!r}: must be time or energy") from None
     if not isinstance(settings, OptimiserSettings):
         raise InputError(f"settings = {settings!r}: must be an OptimiserSettings")
+    if initial is not None and (not isinstance(initial, TiltupTrajectory) or initial.vehicle != v.name):
+        raise InputError(f"initial = {initial!r}: must be a TiltupTrajectory of vehicle {v.name!r}")
     st = settings
     wf0 = v.flywheel.nominal_speed if st.flywheel_speed is None else float(st.flywheel_speed)
     if wf0 > st.speed_margin * v.motors.flywheel.speed_limit:
@@ -689,13 +733,6 @@ def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
     M2 = _substeps(st.rising_time_max, N2, st.rising_substep)
     F1 = _rk4_interval(pm.lying, M1).map(N1)
     F2 = _rk4_interval(pm.rising, M2).map(N2)
-
-    # ---- initial guess: constant-Ω tilt-up at the reduced model's yaw rate.
-    yaw_guess = st.guess_yaw_rate if st.guess_yaw_rate is not None else abs(analyse(v, flywheel_speed=wf0).yaw_rate)
-    (g1t, g1Z, g1U), (g2t, g2Z, g2U) = _servo_guess(pm, st, wf0, yaw_guess)
-    T1g, Z1g, U1g = _resample(g1t, g1Z, g1U, N1, st.phase_time_min)
-    T2g, Z2g, U2g = _resample(g2t, g2Z, g2U, N2, st.phase_time_min)
-    T1g, T2g = min(T1g, st.lying_time_max), min(T2g, st.rising_time_max)
 
     # ---- decision variables, scaled: z = o + s ∘ z̃ (ω_f about ω_f0), τ = τ_max ∘ ũ.
     # Lying, θ stays within a few mrad of the rest pose and θ̇ is small: scaled apart.
@@ -765,36 +802,86 @@ def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
     # Motor power τ_i ω_i at both ends of each interval (trapezoid), driving part only.
     P0, P1 = U * Wn[:, :-1], U * Wn[:, 1:]
     energy = ca.sum2(0.5 * hk * ca.sum1(_smooth_pos(P0, st.power_epsilon) + _smooth_pos(P1, st.power_epsilon)))
-    if obj is Objective.TIME:
-        opti.minimize(T1 + T2 + st.torque_weight * reg)
-    else:
-        opti.minimize(energy + st.torque_weight * reg)
+    goals = {Objective.TIME: T1 + T2 + st.torque_weight * reg, Objective.ENERGY: energy + st.torque_weight * reg}
 
+    # ---- initial guess: a given trajectory, or the constant-Ω tilt-up at the reduced model's yaw rate.
+    if initial is not None:
+        T1g, Z1g, U1g, T2g, Z2g, U2g = _guess_from(initial, N1, N2, st)
+        start = f"{initial.objective} trajectory ({initial.status})"
+    else:
+        yaw_guess = (st.guess_yaw_rate if st.guess_yaw_rate is not None
+                     else abs(analyse(v, flywheel_speed=wf0).yaw_rate))
+        (g1t, g1Z, g1U), (g2t, g2Z, g2U) = _servo_guess(pm, st, wf0, yaw_guess)
+        T1g, Z1g, U1g = _resample(g1t, g1Z, g1U, N1, st.phase_time_min)
+        T2g, Z2g, U2g = _resample(g2t, g2Z, g2U, N2, st.phase_time_min)
+        start = f"constant yaw rate {yaw_guess:.4g} rad/s"
     opti.set_initial(Z1s, ((Z1g - o1) / s1).T)
     opti.set_initial(Z2s, ((Z2g - o) / s).T)
     opti.set_initial(Us, (np.vstack([U1g, U2g]) / tau_max).T)
-    opti.set_initial(T1, T1g)
-    opti.set_initial(T2, T2g)
-    opti.solver("ipopt", {"print_time": False},
-                {"print_level": st.print_level, "sb": "yes", "max_iter": st.max_iter, "tol": st.tol,
-                 "acceptable_tol": st.acceptable_tol, "acceptable_iter": 10, "max_cpu_time": st.max_cpu_time,
-                 "mu_strategy": st.mu_strategy})
+    opti.set_initial(T1, min(T1g, st.lying_time_max))
+    opti.set_initial(T2, min(T2g, st.rising_time_max))
+    ipopt = {"print_level": st.print_level, "sb": "yes", "max_iter": st.max_iter, "tol": st.tol,
+             "acceptable_tol": st.acceptable_tol, "acceptable_iter": 10, "max_cpu_time": st.max_cpu_time,
+             "mu_strategy": st.mu_strategy}
+
+    def solve(goal: Objective, warm: bool):
+        opti.minimize(goals[goal])
+        # Measured on the reference vehicle: L-BFGS solves TIME in ~150 cheap iterations (5 s, the
+        # exact Hessian costs 10× per iteration for the same solution) but stalls on ENERGY, whose
+        # objective is curved in the torques; the exact Hessian converges there.
+        hess = st.hessian if st.hessian != "auto" else ("limited-memory" if goal is Objective.TIME else "exact")
+        opts = dict(ipopt, hessian_approximation=hess)
+        if warm:
+            # From a solved neighbour: keep its multipliers and start the barrier small.
+            opts.update(warm_start_init_point="yes", mu_init=1e-4, warm_start_bound_push=1e-6,
+                        warm_start_mult_bound_push=1e-6)
+        opti.solver("ipopt", {"print_time": False}, opts)
+        try:
+            sol = opti.solve()
+        except RuntimeError:
+            # Opti raises on every non-success return status; that status is what the caller gets.
+            sol = opti.debug
+        stats = opti.stats()
+        return sol, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1)), stats
+
     t0 = time.perf_counter()
-    try:
-        sol = opti.solve()
-    except RuntimeError:
-        # Opti raises on every non-success return status; that status is what the caller gets.
-        sol = opti.debug
+    iters = 0
+    if obj is Objective.ENERGY and initial is None:
+        # The energy problem from the servo guess strays into the hull-hovering region and stalls
+        # there; from the time-optimal trajectory (feasible) it converges.
+        sol, status0, it0, _ = solve(Objective.TIME, warm=False)
+        iters += it0
+        start = f"time-optimal solve ({status0}, {it0} iterations) from {start}"
+        if status0 in SUCCESS_STATUSES:
+            opti.set_initial(sol.value_variables())
+            opti.set_initial(opti.lam_g, sol.value(opti.lam_g))
+        sol, status, it, stats = solve(obj, warm=status0 in SUCCESS_STATUSES)
+    else:
+        sol, status, it, stats = solve(obj, warm=False)
+    iters += it
     wall = time.perf_counter() - t0
-    stats = opti.stats()
-    status = str(stats.get("return_status", "unknown"))
     inf_pr = stats.get("iterations", {}).get("inf_pr", [])
     viol = float(inf_pr[-1]) if len(inf_pr) else math.nan
     z1 = np.asarray(sol.value(Z1)).reshape(5, N1 + 1)
     z2 = np.asarray(sol.value(Z2)).reshape(5, N2 + 1)
     u = np.asarray(sol.value(U)).reshape(S.NU, N).T
-    return _build_result(pm, obj, st, status, int(stats.get("iter_count", -1)), viol, wall, float(sol.value(opti.f)),
-                         z1, z2, u, float(sol.value(T1)), float(sol.value(T2)), M1, M2, wf0, tau_max)
+    return _build_result(pm, obj, st, status, iters, viol, wall, float(sol.value(goals[obj])), z1, z2, u,
+                         float(sol.value(T1)), float(sol.value(T2)), M1, M2, wf0, tau_max, start)
+
+
+def _guess_from(traj: "TiltupTrajectory", N1: int, N2: int, st: OptimiserSettings):
+    """Nodes and interval torques of a stored trajectory, resampled onto this grid."""
+    T1 = float(np.clip(traj.lying_time, st.phase_time_min, st.lying_time_max))
+    T2 = float(np.clip(traj.final_time - traj.lying_time, st.phase_time_min, st.rising_time_max))
+    z = traj.x[:, _Z_IDX]
+    out = []
+    for t0, T, n in ((0.0, T1, N1), (T1, T2, N2)):
+        tg = t0 + np.linspace(0.0, T, n + 1)
+        Zg = np.stack([np.interp(tg, traj.t, z[:, i]) for i in range(5)], axis=1)
+        mid = 0.5 * (tg[:-1] + tg[1:])
+        k = np.clip(np.searchsorted(traj.t, mid, side="right") - 1, 0, len(traj.u) - 1)
+        out += [T, Zg, np.array(traj.u[k])]
+    return tuple(out)
 
 
 def _touching_rows(pm: PhaseModel) -> list[int]:
@@ -802,7 +889,7 @@ def _touching_rows(pm: PhaseModel) -> list[int]:
     return [i for i, c in enumerate(allc) if any(np.allclose(c, t) for t in pm.corners)]
 
 
-def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T2, M1, M2, wf0, tau_max):
+def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T2, M1, M2, wf0, tau_max, start):
     """Full states, positions and the checked figures of a solution (evaluated anew, not taken from the NLP)."""
     v = pm.vehicle
     N1, N2 = z1.shape[1] - 1, z2.shape[1] - 1
@@ -815,7 +902,17 @@ def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T
     x = np.empty((N + 1, S.NX))
     for k in range(N + 1):
         x[k] = _np(pm.full(Z[k]))
-    # Positions (ψ, x, y, wheel angles): RK4 of the kinematics along each interval, the same substeps.
+    # Positions (ψ, x, y, wheel angles): RK4 of the kinematics along each interval with the same
+    # substeps; the wheel forces at every substep start and at each interval end.
+    fric, normals = [], []
+
+    def wheel_check(fz, z, uk):
+        _, nrm, grd, _, _ = fz(z, uk)
+        nrm, grd = _np(nrm), _np(grd)
+        normals.extend(nrm)
+        for w in (0, 1):
+            fric.append(math.hypot(grd[w], 0.5 * grd[2]) / max(mu * nrm[w], 1e-12))
+
     pos = np.zeros(5)
     x[0, [S.YAW, S.X, S.Y, S.WL_ANG, S.WR_ANG]] = pos
     for k in range(N):
@@ -829,30 +926,22 @@ def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T
         e = np.r_[Z[k], pos]
         hs = h[k] / m
         for _ in range(m):
+            wheel_check(fz, e[:5], u[k])
             k1 = ext(e)
             k2 = ext(e + 0.5 * hs * k1)
             k3 = ext(e + 0.5 * hs * k2)
             k4 = ext(e + hs * k3)
             e = e + hs / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        wheel_check(fz, Z[k + 1], u[k])
         pos = e[5:]
         x[k + 1, [S.YAW, S.X, S.Y, S.WL_ANG, S.WR_ANG]] = pos
-    # Wheel contact forces at both ends of each interval with its torque.
-    fric, normals = [], []
-    for k in range(N):
-        fz = pm.lying if phase[k] == 1 else pm.rising
-        for j in (k, k + 1):
-            _, nrm, grd, _, _ = fz(Z[j], u[k])
-            nrm, grd = _np(nrm), _np(grd)
-            normals.extend(nrm)
-            for w in (0, 1):
-                fric.append(math.hypot(grd[w], 0.5 * grd[2]) / max(mu * nrm[w], 1e-12))
     ws = x[:, [S.WL_SPEED, S.WR_SPEED, S.FW_SPEED]]
     w_lim = np.array([v.motors.wheel.speed_limit] * 2 + [v.motors.flywheel.speed_limit])
     # Exact positive part of the motor power, trapezoid over each interval with its held torque.
     energy = float(np.sum(0.5 * h * np.sum(np.maximum(0.0, u * ws[:-1]) + np.maximum(0.0, u * ws[1:]), axis=1)))
     clear = np.array([float(np.min(_np(pm.heights(x[k, S.THETA])))) for k in range(N + 1)])
-    off = np.flatnonzero(clear >= 0.0)
-    liftoff = float(t[off[0]]) if off.size else math.inf
+    off = np.flatnonzero(clear >= -1e-6)      # the NLP holds the hull-off constraint to its tolerance
+    liftoff = float(t[off[0]]) if off.size else math.nan
     I1p = v.flywheel.axial_inertia
     for a in (t, x, u, phase):
         a.setflags(write=False)
@@ -864,7 +953,7 @@ def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T
         max_torque_use=float(np.max(np.abs(u) / tau_max)), max_speed_use=float(np.max(np.abs(ws) / w_lim)),
         max_friction_use=float(max(fric)), min_normal_load=float(min(normals)),
         min_hull_clearance=float(np.min(clear[N1:])), constraint_violation=viol, solve_time=wall,
-        settings=st.to_json())
+        initial_guess=start, settings=st.to_json())
 
 
 # ---------------------------------------------------------------------------------------------
