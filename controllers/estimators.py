@@ -27,9 +27,12 @@ the accelerometer reads f = (−g sinθ, 0, g cosθ), θ_acc = atan2(−f_x, f_z
    cannot see the accelerations of balancing or of O sliding.
 
    Rest detector: "quiet" when |ω|, | |f_c| − g |, and the deviations of ω and f
-   from their slow means are all small; "still" after ``still_steps`` quiet steps in
-   a row.  Still, the accelerometer sees gravity alone and is trusted to its
-   sensor noise: this is where the gyro bias is calibrated (start-up lying still).
+   from their running means are all small; "still" after ``still_steps`` quiet steps in
+   a row.  The means run over the n samples since the level bounds (|ω|, | |f_c| − g |,
+   rejection) last failed, c = max(c_s, 1/(n + 1)), so a shock (the body dropping onto its
+   hull) is forgotten as soon as it is over.  Still,
+   the accelerometer sees gravity alone and is trusted to its sensor noise: this is where
+   the gyro bias is calibrated (start-up lying still; the supervisor waits for it).
 
 2. Tilt filters.  (a) Complementary filter (:func:`cf_step`), second order with
    a bias integrator (Mahony-style PI on the accelerometer tilt error):
@@ -42,10 +45,12 @@ the accelerometer reads f = (−g sinθ, 0, g cosθ), θ_acc = atan2(−f_x, f_z
    white angular acceleration (PSD q_θ̈) and random-walk bias (PSD q_b);
    measurements z_g = θ̇ + b (gyro y, R_g) and z_a = θ_acc (variance r_a per step,
    :func:`accel_variance`: sensor noise at rest, plus ((σ_u0 + κ|ω|)/g)² moving, for
-   the acceleration of O that nothing measures), applied as sequential scalar
-   updates with the Joseph form (identical to filterpy's joint update; tested).
-   A saturated gyro skips the gyro update, a rejected accelerometer skips the accel
-   update.  kf_step is a batched restatement of filterpy's predict/update (one
+   the acceleration of O that nothing measures) and, while the front end reports the
+   body still, the zero-rate pseudo-measurement z_0 = θ̇ = 0 (variance R_0: the gyro
+   reading is then the bias, calibrated in a fraction of a second), applied as
+   sequential scalar updates with the Joseph form (identical to filterpy's joint
+   update; tested).  A saturated gyro skips the gyro update, a rejected accelerometer
+   skips the accel update.  kf_step is a batched restatement of filterpy's predict/update (one
    ``KalmanFilter`` object per trial would be too slow for Monte Carlo);
    :func:`filterpy_filter` builds the equivalent filterpy object.
 
@@ -63,7 +68,8 @@ Order of one control step (:func:`estimator_step`; a C port must follow it):
     3. α–β on (m_L, m_R, φ) → wheel speeds ω_L, ω_R and φ̇;  v = r φ̇
     4. front end (ω_c, f, v, θ⁻, clip flags) → θ_acc, rejected, still, |ω_c|
     5. first step only: θ = θ_acc (when reset without θ0)
-    6. CF: cf_step(ω_y raw, ...) | KF: r_a = accel_variance(still, |ω_c|); kf_step(ω_y raw, ...)
+    6. CF: cf_step(ω_y raw, ...) | KF: r_a = accel_variance(still, |ω_c|); kf_step(ω_y raw, ...):
+       predict, gyro update, accelerometer update, zero-rate update (when still)
        (both take the raw ω_y: they estimate the bias themselves)
     7. yaw_step(ω raw, θ (after step 6), ω_L, ω_R)
 
@@ -130,10 +136,12 @@ class FrontEndDesign:
     accel_cutoff: float                #: Hz, the cut-off c_v was derived from
     still_rate: float = 0.1            #: rad/s, bound on |ω| for "quiet" (above the turn-on bias)
     still_accel: float = 0.3           #: m/s², bound on | |f_c| − g | for "quiet"
-    still_rate_dev: float = 0.025      #: rad/s, bound on |ω − ω̄| (ω̄: slow mean) for "quiet"
+    still_rate_dev: float = 0.025      #: rad/s, bound on |ω − ω̄| (ω̄: running mean) for "quiet"
     still_accel_dev: float = 0.3       #: m/s², bound on |f − f̄| for "quiet"
-    still_mean_coeff: float = 0.0063   #: 1, low-pass coefficient c_s of the means ω̄, f̄
+    still_mean_coeff: float = 0.0063   #: 1, c_s: floor of the running means' coefficient max(c_s, 1/(n + 1))
     still_steps: int = 125             #: control steps of continuous quiet before the body counts as still
+    # Derived in __post_init__:
+    still_mean_cap: int = field(default=0, init=False)  #: the means' count n stops here: 1/(n + 1) ≤ c_s beyond
 
     def __post_init__(self):
         for name in ("dt", "gravity", "wheel_radius", "reject_threshold", "alpha_cutoff", "accel_cutoff",
@@ -143,6 +151,8 @@ class FrontEndDesign:
             raise InputError(f"FrontEndDesign.still_mean_coeff = {self.still_mean_coeff!r}: must be in (0, 1]")
         if isinstance(self.still_steps, bool) or not isinstance(self.still_steps, int) or self.still_steps < 1:
             raise InputError(f"FrontEndDesign.still_steps = {self.still_steps!r}: must be an integer >= 1")
+        # n_cap = ⌈1/c_s⌉ − 1: the smallest n with 1/(n + 1) ≤ c_s (from there on the mean is exponential)
+        object.__setattr__(self, "still_mean_cap", max(0, math.ceil(1.0 / self.still_mean_coeff) - 1))
         for name in ("alpha_coeff", "accel_coeff"):
             c = getattr(self, name)
             if not 0 < c <= 1:
@@ -166,6 +176,14 @@ def design_front_end(vehicle, *, compensate: bool = True, encoder_accel: bool = 
     from their slow means (time constant ``still_mean_time``) stay below ``still_dev_sigmas``
     times the per-axis noise of one control sample (σ = N √f_s / √k; 6σ on the 3-axis norm is
     beyond its 99.99 % quantile, 4.6σ): the deviations see an oscillation whatever the biases.
+    The means are running means over the samples since the level bounds last failed (the body
+    was moving), exponential (time constant ``still_mean_time``) once that is longer, so a shock
+    (the body dropping onto its hull: | |f| − g | of several m/s²) is forgotten as soon as it is
+    over, while an oscillation inside the level bounds stays in the means and shows in the
+    deviations.  (An exponential mean seeded with the first sample kept the drop in it: in the
+    closed loop it never reported the reference body still during the ≈ 1 s it lies on its hull
+    before the tilt-up, in 8 of 8 replayed quick-campaign trials, and the gyro bias was left
+    uncalibrated.)
     ``still_time`` of continuous quiet makes the body still; one loud sample ends it.
     """
     v = load_vehicle(vehicle)
@@ -197,12 +215,13 @@ class FrontEndState(NamedTuple):
     quiet_steps: np.ndarray   #: (n,) int, consecutive quiet steps, capped at still_steps
     mean_gyro: np.ndarray     #: (n, 3) rad/s, slow mean ω̄ of the bias-corrected gyro
     mean_accel: np.ndarray    #: (n, 3) m/s², slow mean f̄ of the accelerometer
+    mean_count: np.ndarray    #: (n,) int, samples in the means since the level bounds last failed, capped at still_mean_cap
 
 
 def front_end_initial(n: int) -> FrontEndState:
     z3, z = np.zeros((n, 3)), np.zeros(n)
-    return FrontEndState(z3, z3.copy(), z, z.copy(), np.zeros(n, bool), np.zeros(n, np.int64), z3.copy(),
-                         z3.copy())
+    zi = np.zeros(n, np.int64)
+    return FrontEndState(z3, z3.copy(), z, z.copy(), np.zeros(n, bool), zi, z3.copy(), z3.copy(), zi.copy())
 
 
 class TiltMeasurement(NamedTuple):
@@ -249,21 +268,27 @@ def front_end_step(state: FrontEndState, gyro, accel, forward_speed, theta_prior
         rejected |= np.abs(mag_err) > d.reject_threshold
     if d.compensate:
         rejected |= gsat
-    # slow means (first sample: ω̄ = ω, f̄ = f):  ω̄ ← ω̄ + c_s (ω − ω̄) ;  f̄ ← f̄ + c_s (f − f̄)
-    mg = np.where(primed[:, None], state.mean_gyro + d.still_mean_coeff * (gyro - state.mean_gyro), gyro)
-    ma = np.where(primed[:, None], state.mean_accel + d.still_mean_coeff * (accel - state.mean_accel), accel)
+    # running means since the body was last moving (n samples; n = 0 on the first sample and after a
+    # level violation):  c = max(c_s, 1/(n + 1)) ;  ω̄ ← ω̄ + c (ω − ω̄) ;  f̄ ← f̄ + c (f − f̄)
+    c_m = np.maximum(d.still_mean_coeff, 1.0 / (state.mean_count + 1))[:, None]
+    mg = state.mean_gyro + c_m * (gyro - state.mean_gyro)
+    ma = state.mean_accel + c_m * (accel - state.mean_accel)
     dg, da = gyro - mg, accel - ma
     # |ω| = √(ω_x² + ω_y² + ω_z²)
     rate_norm = np.sqrt(np.sum(gyro * gyro, axis=1))
-    # quiet = |ω| < ω_still  and  |e_g| < e_still  and  |ω − ω̄| < δω  and  |f − f̄| < δf  and not rejected
-    quiet = ((rate_norm < d.still_rate) & (np.abs(mag_err) < d.still_accel)
-             & (np.sqrt(np.sum(dg * dg, axis=1)) < d.still_rate_dev)
-             & (np.sqrt(np.sum(da * da, axis=1)) < d.still_accel_dev) & ~rejected)
+    # level = |ω| < ω_still  and  |e_g| < e_still  and not rejected
+    level = (rate_norm < d.still_rate) & (np.abs(mag_err) < d.still_accel) & ~rejected
+    # quiet = level  and  |ω − ω̄| < δω  and  |f − f̄| < δf
+    quiet = (level & (np.sqrt(np.sum(dg * dg, axis=1)) < d.still_rate_dev)
+             & (np.sqrt(np.sum(da * da, axis=1)) < d.still_accel_dev))
     # n_q = quiet ? min(n_q + 1, N_still) : 0 ;  still = (n_q ≥ N_still)
     count = np.where(quiet, np.minimum(state.quiet_steps + 1, d.still_steps), 0)
     still = count >= d.still_steps
+    # n = level ? min(n + 1, n_cap) : 0   (moving restarts the means; an oscillation inside the level
+    # bounds stays in them, so that its deviations from the mean keep showing it)
+    m_count = np.where(level, np.minimum(state.mean_count + 1, d.still_mean_cap), 0)
     new = FrontEndState(gyro.copy(), alpha, np.asarray(forward_speed, float).copy(), fwd, np.ones_like(primed),
-                        count, mg, ma)
+                        count, mg, ma, m_count)
     return new, TiltMeasurement(theta, f, mag_err, rejected, still, rate_norm)
 
 
@@ -348,6 +373,7 @@ def cf_step(state: CfState, gyro_y, gyro_saturated, theta_acc, accel_ok, still, 
 
 H_GYRO = (0.0, 1.0, 1.0)    #: z_g = θ̇ + b
 H_ACCEL = (1.0, 0.0, 0.0)   #: z_a = θ
+H_ZERO_RATE = (0.0, 1.0, 0.0)   #: z_0 = θ̇ = 0 while the body is still (zero-rate pseudo-measurement)
 
 
 @dataclass(frozen=True, eq=False)
@@ -364,20 +390,22 @@ class KalmanDesign:
     gravity: float             #: m/s²
     unmodelled_accel: float = 0.0           #: m/s², σ_u0: unmodelled acceleration while moving, at |ω| = 0
     unmodelled_accel_per_rate: float = 0.0  #: m/s² per rad/s, κ: its growth with |ω|
-    # Derived in __post_init__ (steady state of the filter with both updates every step):
+    R_zero_rate: float = 0.0   #: (rad/s)², variance of the zero-rate update θ̇ = 0 applied while still (0: off)
+    # Derived in __post_init__ (steady state of the filter with every update every step):
     R_accel: float = field(default=float("nan"), init=False)  #: rad², moving at |ω| = 0: R_still + (σ_u0/g)²
     K_ss: np.ndarray = field(default=None, init=False)        #: (3, 2) gain, columns (gyro, accel), moving
     P_ss: np.ndarray = field(default=None, init=False)        #: (3, 3) posterior covariance, moving
     P_ss_prior: np.ndarray = field(default=None, init=False)  #: (3, 3) prior covariance (DARE), moving
     bandwidth: float = field(default=float("nan"), init=False)  #: Hz, −3 dB of θ_acc → θ̂, moving
-    K_ss_still: np.ndarray = field(default=None, init=False)  #: (3, 2) gain at rest
+    K_ss_still: np.ndarray = field(default=None, init=False)  #: (3, 2) gain at rest, columns (gyro, accel)
+    K_ss_still_zero_rate: np.ndarray = field(default=None, init=False)  #: (3,) gain of the zero-rate update at rest
     P_ss_still: np.ndarray = field(default=None, init=False)  #: (3, 3) posterior covariance at rest
     bandwidth_still: float = field(default=float("nan"), init=False)  #: Hz, −3 dB at rest
 
     def __post_init__(self):
         for name in ("dt", "R_gyro", "R_accel_still", "pitch_accel_psd", "bias_psd", "gravity"):
             _positive(f"KalmanDesign.{name}", getattr(self, name))
-        for name in ("unmodelled_accel", "unmodelled_accel_per_rate"):
+        for name in ("unmodelled_accel", "unmodelled_accel_per_rate", "R_zero_rate"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise InputError(f"KalmanDesign.{name} = {val!r}: must be a finite number >= 0")
@@ -385,17 +413,26 @@ class KalmanDesign:
         for name, shape in (("F", (3, 3)), ("Q", (3, 3)), ("P0", (3, 3))):
             object.__setattr__(self, name, _ro(as_array(getattr(self, name), f"KalmanDesign.{name}", shape)))
         for suffix, r_a in (("", self.R_accel), ("_still", self.R_accel_still)):
-            K, P_post, P_prior = _steady_state(self.F, self.Q, self.R_gyro, r_a)
-            object.__setattr__(self, "K_ss" + suffix, _ro(K))
+            # at rest the zero-rate update joins the gyro and accelerometer ones (when on)
+            r_0 = self.R_zero_rate if suffix else 0.0
+            K, P_post, P_prior = _steady_state(self.F, self.Q, self.R_gyro, r_a, r_0)
+            object.__setattr__(self, "K_ss" + suffix, _ro(K[:, :2]))
             object.__setattr__(self, "P_ss" + suffix, _ro(P_post))
             if not suffix:
                 object.__setattr__(self, "P_ss_prior", _ro(P_prior))
+            else:
+                object.__setattr__(self, "K_ss_still_zero_rate", _ro(K[:, 2] if r_0 > 0 else np.zeros(3)))
             object.__setattr__(self, "bandwidth" + suffix, _kf_bandwidth(self.F, K, self.dt))
 
 
-def _steady_state(F, Q, r_g, r_a):
-    H = np.array([H_GYRO, H_ACCEL])
-    R = np.diag([r_g, r_a])
+def _rows(r_0):
+    # measurement rows (gyro, accel[, zero rate])
+    return np.array([H_GYRO, H_ACCEL] + ([H_ZERO_RATE] if r_0 > 0 else []))
+
+
+def _steady_state(F, Q, r_g, r_a, r_0=0.0):
+    H = _rows(r_0)
+    R = np.diag([r_g, r_a] + ([r_0] if r_0 > 0 else []))
     # Prior covariance of the filter: P = F P Fᵀ + Q − F P Hᵀ (H P Hᵀ + R)⁻¹ H P Fᵀ
     P = solve_discrete_are(F.T, H.T, Q, R)
     S = H @ P @ H.T + R
@@ -407,7 +444,7 @@ def _steady_state(F, Q, r_g, r_a):
 
 def _kf_bandwidth(F, K, dt):
     # x_k = (I − K H) F x_{k−1} + K z_k  ⇒  θ̂/θ_acc = e₁ᵀ (I − A z⁻¹)⁻¹ K e₂
-    H = np.array([H_GYRO, H_ACCEL])
+    H = _rows(1.0 if K.shape[1] == 3 else 0.0)
     A = (np.eye(3) - K @ H) @ F
     f = np.logspace(-4, math.log10(0.5 / dt), 4000)
     z = np.exp(1j * 2 * np.pi * f * dt)
@@ -419,7 +456,8 @@ def _kf_bandwidth(F, K, dt):
 def design_kalman(vehicle, *, imu_params: ImuParams | None = None, pitch_accel_psd: float = 10.0,
                   bias_psd: float | None = None, unmodelled_accel: float = 0.5,
                   unmodelled_accel_per_rate: float = 1.0, front_end: FrontEndDesign | None = None, initial_theta_std: float = math.radians(5.0),
-                  initial_rate_std: float = 0.1, initial_bias_std: float | None = None) -> KalmanDesign:
+                  initial_rate_std: float = 0.1, initial_bias_std: float | None = None,
+                  zero_rate_std: float | None = None) -> KalmanDesign:
     """The pitch Kalman filter for ``vehicle`` from its IMU noise budget.
 
     R_gyro = (N_g² f_s + lsb²/12) / k for k IMU samples per control period.
@@ -442,6 +480,19 @@ def design_kalman(vehicle, *, imu_params: ImuParams | None = None, pitch_accel_p
     white-acceleration Q, q_θ̈[[Δt³/3, Δt²/2], [Δt²/2, Δt]], would add q_θ̈Δt³/3 of pitch
     noise per step that no gyro reading resolves — 400x the gyro's R_gyro Δt² at the default
     q_θ̈ — and so trust the accelerometer up to ≈ 1 Hz.)
+
+    Zero-rate update (ZARU; Skog et al. 2010).  While the front end reports the body still, its
+    pitch rate is zero: the pseudo-measurement z_0 = θ̇ = 0 makes the gyro reading itself the
+    bias, b = ω_y − θ̇.  The accelerometer alone resolves the bias only from the drift of θ,
+    σ_b ≈ √(12 R_a,still) / (T^{3/2} √f_c): 1.5 mrad/s after T = 0.6 s on the reference IMU,
+    which the ≈ 3 s tilt-up integrates to 0.3°; with the zero-rate update σ_b ≈
+    √((R_g + R_0)/(T f_c)) = 0.5 mrad/s.  R_0 = ``zero_rate_std``² (0 turns it off) stands for the
+    rate of a motion that has begun but that the rest detector does not see yet (its deviation
+    bound is 6 σ_g on the 3-axis norm): default σ_0 = 2 σ_g, R_0 = 4 R_gyro.  Measured: R_0 = R_gyro
+    lets a balancing oscillation that grows out of rest pull the bias before the detector sees
+    it (0.12° RMS on the synthetic balancing case, against 0.08° without the update); 4 R_gyro:
+    0.10°, with the same handover errors in the closed loop; 16 R_gyro and more weaken the
+    calibration (closed-loop balancing 0.08° → 0.10° RMS).
     """
 
     v = load_vehicle(vehicle)
@@ -470,9 +521,16 @@ def design_kalman(vehicle, *, imu_params: ImuParams | None = None, pitch_accel_p
     b0 = ip.scalar("gyro_turn_on_bias") if initial_bias_std is None else float(initial_bias_std)
     P0 = np.diag([_positive("initial_theta_std", initial_theta_std) ** 2,
                   _positive("initial_rate_std", initial_rate_std) ** 2, max(b0, 1e-6) ** 2])
+    if zero_rate_std is None:
+        # σ_0 = 2 σ_g
+        r_0 = 4.0 * r_g
+    elif isinstance(zero_rate_std, (int, float)) and math.isfinite(zero_rate_std) and zero_rate_std >= 0:
+        r_0 = float(zero_rate_std) ** 2
+    else:
+        raise InputError(f"zero_rate_std = {zero_rate_std!r}: must be a finite number >= 0 (rad/s; 0: off)")
     return KalmanDesign(dt=dt, F=F, Q=Q, R_gyro=r_g, R_accel_still=r_a_still, P0=P0, pitch_accel_psd=q_acc,
                         bias_psd=q_b, gravity=v.gravity, unmodelled_accel=float(unmodelled_accel),
-                        unmodelled_accel_per_rate=float(unmodelled_accel_per_rate))
+                        unmodelled_accel_per_rate=float(unmodelled_accel_per_rate), R_zero_rate=r_0)
 
 
 class KfState(NamedTuple):
@@ -486,21 +544,36 @@ def kf_initial(n: int, design: KalmanDesign, theta0, theta_dot0=0.0, bias0=0.0) 
     return KfState(x, np.broadcast_to(design.P0, (n, 3, 3)).copy())
 
 
+def _mv(M, v):
+    """M v for a batch, (n|1, 3, 3) × (n, 3) → (n, 3), summed in a fixed order (k = 0, 1, 2).
+
+    Written out rather than ``@``: BLAS picks its kernel by shape, so a trial's round-off would
+    depend on how many trials share the batch, and the closed loop amplifies that into a different
+    handover step (tests/test_batch_invariance.py).  The C step sums in the same order."""
+    return M[..., 0] * v[:, None, 0] + M[..., 1] * v[:, None, 1] + M[..., 2] * v[:, None, 2]
+
+
+def _mm(A, B):
+    """A B for batches of 3×3 matrices (n|1, 3, 3), summed in a fixed order (see :func:`_mv`)."""
+    return (A[..., :, 0, None] * B[..., None, 0, :] + A[..., :, 1, None] * B[..., None, 1, :]
+            + A[..., :, 2, None] * B[..., None, 2, :])
+
+
 def _scalar_update(x, P, z, h, r, ok, wrap):
     # y = z − h x
-    y = z - x @ h
+    y = z - (x[:, 0] * h[0] + x[:, 1] * h[1] + x[:, 2] * h[2])
     if wrap:
         y = _wrap(y)
     # Ph = P hᵀ ;  s = h P hᵀ + r
-    Ph = P @ h
-    s = Ph @ h + r
+    Ph = P[:, :, 0] * h[0] + P[:, :, 1] * h[1] + P[:, :, 2] * h[2]
+    s = Ph[:, 0] * h[0] + Ph[:, 1] * h[1] + Ph[:, 2] * h[2] + r
     # k = P hᵀ / s
     k = Ph / s[:, None]
     # x = x + k y
     xn = x + k * y[:, None]
     # P = (I − k h) P (I − k h)ᵀ + r k kᵀ   (Joseph form)
     IKH = np.eye(3)[None] - k[:, :, None] * h[None, None, :]
-    Pn = IKH @ P @ np.swapaxes(IKH, 1, 2) + np.reshape(r, (-1, 1, 1)) * k[:, :, None] * k[:, None, :]
+    Pn = _mm(_mm(IKH, P), np.swapaxes(IKH, 1, 2)) + np.reshape(r, (-1, 1, 1)) * k[:, :, None] * k[:, None, :]
     return np.where(ok[:, None], xn, x), np.where(ok[:, None, None], Pn, P)
 
 
@@ -513,22 +586,27 @@ def accel_variance(still, rate_norm, design: KalmanDesign) -> np.ndarray:
     return np.where(np.asarray(still, bool), d.R_accel_still, d.R_accel_still + s_u * s_u)
 
 
-def kf_step(state: KfState, gyro_y, gyro_ok, theta_acc, accel_ok, r_accel, design: KalmanDesign):
+def kf_step(state: KfState, gyro_y, gyro_ok, theta_acc, accel_ok, r_accel, design: KalmanDesign, still=None):
     """Pure Kalman step; returns (state, (θ, θ̇, b)).
 
     gyro_y, theta_acc: (n,) rad/s, rad; gyro_ok, accel_ok: (n,) bool; r_accel: (n,) rad², this
-    step's accelerometer-tilt variance (:func:`accel_variance`).
+    step's accelerometer-tilt variance (:func:`accel_variance`); still: (n,) bool, the body is
+    at rest (the zero-rate update runs when ``design.R_zero_rate`` > 0; None: not still).
     """
     F, Q = design.F, design.Q
     # x⁻ = F x
-    x = state.x @ F.T
+    x = _mv(F[None], state.x)
     # P⁻ = F P Fᵀ + Q
-    P = F[None] @ state.P @ F.T[None] + Q[None]
+    P = _mm(_mm(F[None], state.P), F.T[None]) + Q[None]
     # gyro update (skipped while the gyro is saturated)
     x, P = _scalar_update(x, P, gyro_y, np.asarray(H_GYRO), design.R_gyro, np.asarray(gyro_ok, bool), False)
     # accelerometer-tilt update (skipped when rejected), variance r_a
     r_a = np.broadcast_to(np.asarray(r_accel, float), x.shape[:1])
     x, P = _scalar_update(x, P, theta_acc, np.asarray(H_ACCEL), r_a, np.asarray(accel_ok, bool), True)
+    if design.R_zero_rate > 0 and still is not None:
+        # zero-rate update z_0 = θ̇ = 0 while still (variance R_0)
+        x, P = _scalar_update(x, P, np.zeros(x.shape[0]), np.asarray(H_ZERO_RATE), design.R_zero_rate,
+                              np.asarray(still, bool), False)
     return KfState(x, P), (x[:, 0], x[:, 1], x[:, 2])
 
 
@@ -549,24 +627,27 @@ def filterpy_filter(design: KalmanDesign, x0, P0=None):
     return kf
 
 
-def kalman_filterpy_reference(design: KalmanDesign, gyro_y, gyro_ok, theta_acc, accel_ok, r_accel, x0, P0=None):
+def kalman_filterpy_reference(design: KalmanDesign, gyro_y, gyro_ok, theta_acc, accel_ok, r_accel, x0, P0=None,
+                              still=None):
     """Reference run of the same filter with filterpy's KalmanFilter, one trial at a time.
 
-    Inputs (K, n) (the accelerometer innovation is not wrapped: keep θ away from ±π);
-    returns (x (K, n, 3), P (K, n, 3, 3)).  Slow; for tests.
+    Inputs (K, n) (the accelerometer innovation is not wrapped: keep θ away from ±π; ``still``
+    adds the zero-rate row z_0 = θ̇ = 0 where true); returns (x (K, n, 3), P (K, n, 3, 3)).
+    Slow; for tests.
     """
     gyro_y, theta_acc = np.asarray(gyro_y, float), np.asarray(theta_acc, float)
     K_, n = gyro_y.shape
     xs, Ps = np.empty((K_, n, 3)), np.empty((K_, n, 3, 3))
-    H = np.array([H_GYRO, H_ACCEL])
+    H = np.array([H_GYRO, H_ACCEL, H_ZERO_RATE])
+    zr = np.zeros((K_, n), bool) if still is None or design.R_zero_rate <= 0 else np.asarray(still, bool)
     for i in range(n):
         kf = filterpy_filter(design, x0[i], None if P0 is None else P0[i])
         for k in range(K_):
             kf.predict()
-            r = np.array([design.R_gyro, r_accel[k, i]])
-            rows = [j for j, ok in enumerate((gyro_ok[k, i], accel_ok[k, i])) if ok]
+            r = np.array([design.R_gyro, r_accel[k, i], design.R_zero_rate])
+            rows = [j for j, ok in enumerate((gyro_ok[k, i], accel_ok[k, i], zr[k, i])) if ok]
             if rows:
-                z = np.array([gyro_y[k, i], theta_acc[k, i]])[rows]
+                z = np.array([gyro_y[k, i], theta_acc[k, i], 0.0])[rows]
                 kf.dim_z = len(rows)   # filterpy checks z against dim_z
                 kf.update(z, R=np.diag(r[rows]), H=H[rows])
             xs[k, i], Ps[k, i] = kf.x[:, 0], kf.P
@@ -795,7 +876,7 @@ def estimator_step(state: EstimatorState, sample: ControlSample, design: Estimat
     tilt = _set_theta(state.tilt, state.primed, tm.theta)
     if isinstance(d.tilt, KalmanDesign):
         r_a = accel_variance(tm.still, tm.rate_norm, d.tilt)
-        tilt, (th, thd, b) = kf_step(tilt, gyro[:, 1], ~gsat, tm.theta, ~tm.rejected, r_a, d.tilt)
+        tilt, (th, thd, b) = kf_step(tilt, gyro[:, 1], ~gsat, tm.theta, ~tm.rejected, r_a, d.tilt, tm.still)
     else:
         tilt, (th, thd, b) = cf_step(tilt, gyro[:, 1], gsat, tm.theta, ~tm.rejected, tm.still, d.tilt)
     offset, yaw = yaw_step(state.yaw_offset, gyro, th, ws, d.wheels)
@@ -850,6 +931,7 @@ def export_coefficients(design: EstimatorDesign) -> dict:
         "still_rate": (fe.still_rate, "rad/s"), "still_accel": (fe.still_accel, "m/s^2"),
         "still_rate_dev": (fe.still_rate_dev, "rad/s"), "still_accel_dev": (fe.still_accel_dev, "m/s^2"),
         "still_mean_lpf": (fe.still_mean_coeff, "1"), "still_steps": (fe.still_steps, "steps"),
+        "still_mean_cap": (fe.still_mean_cap, "steps"),
         "wheel_radius": (w.wheel_radius, "m"), "half_track": (w.half_track, "m"),
         "count_to_rad": (w.count_to_rad, "rad"), "wheel_alpha": (w.alpha, "1"), "wheel_beta": (w.beta, "1"),
         "k_yaw": (w.k_yaw, "1"),
@@ -861,7 +943,7 @@ def export_coefficients(design: EstimatorDesign) -> dict:
     else:
         out.update(kf_R_gyro=(t.R_gyro, "(rad/s)^2"), kf_R_accel_still=(t.R_accel_still, "rad^2"),
                    kf_sigma_u0=(t.unmodelled_accel, "m/s^2"), kf_kappa=(t.unmodelled_accel_per_rate, "m/s^2 per rad/s"),
-                   kf_gravity=(t.gravity, "m/s^2"))
+                   kf_gravity=(t.gravity, "m/s^2"), kf_R_zero_rate=(t.R_zero_rate, "(rad/s)^2"))
         units = ("rad", "rad/s", "rad/s")
         for i in range(3):
             for j in range(3):

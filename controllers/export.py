@@ -63,7 +63,7 @@ from plants.checks import InputError
 from plants.state import INPUT_NAMES, INPUT_UNITS
 from plants.vehicle import to_dict as vehicle_to_dict
 from .balance import SolverStatus
-from .estimators import EstimatorDesign, KalmanDesign, H_ACCEL, H_GYRO, export_coefficients
+from .estimators import EstimatorDesign, KalmanDesign, H_ACCEL, H_GYRO, H_ZERO_RATE, export_coefficients
 from .handover import HandoverSet
 from .supervisor import HandoverRule, Mode, SupervisorSettings
 from .tiltup import TiltupParams
@@ -207,8 +207,11 @@ def _estimator_sections(est: EstimatorDesign) -> dict:
         "still_accel": _leaf(fe.still_accel, "m/s^2", "rest detector: ||f| - g| bound"),
         "still_rate_dev": _leaf(fe.still_rate_dev, "rad/s", "rest detector: |w - mean w| bound"),
         "still_accel_dev": _leaf(fe.still_accel_dev, "m/s^2", "rest detector: |f - mean f| bound"),
-        "still_mean_coeff": _leaf(fe.still_mean_coeff, "1", "rest detector: low-pass coefficient of the means"),
+        "still_mean_coeff": _leaf(fe.still_mean_coeff, "1", "rest detector: floor c_s of the running means' coefficient"),
         "still_steps": _leaf(int(fe.still_steps), "steps", "rest detector: quiet steps in a row before 'still'"),
+        "still_mean_cap": _leaf(int(fe.still_mean_cap), "steps",
+                                "rest detector: the running means' sample count n stops here "
+                                "(coefficient max(still_mean_coeff, 1/(n + 1)))"),
     }
     if isinstance(t, KalmanDesign):
         out["kalman"] = {
@@ -217,6 +220,8 @@ def _estimator_sections(est: EstimatorDesign) -> dict:
             "P0": _leaf(t.P0, "SI", "initial covariance"),
             "H_gyro": _leaf(np.asarray(H_GYRO), "1", "gyro-y measurement row, z_g = theta_dot + b"),
             "H_accel": _leaf(np.asarray(H_ACCEL), "1", "accelerometer-tilt measurement row, z_a = theta"),
+            "H_zero_rate": _leaf(np.asarray(H_ZERO_RATE), "1", "zero-rate pseudo-measurement row, z_0 = theta_dot = 0 while still"),
+            "R_zero_rate": _leaf(t.R_zero_rate, "(rad/s)^2", "zero-rate update variance while still (0: off)"),
             "R_gyro": _leaf(t.R_gyro, "(rad/s)^2", "gyro-y measurement variance per control sample"),
             "R_accel_still": _leaf(t.R_accel_still, "rad^2", "accelerometer-tilt variance at rest"),
             "R_accel": _leaf(t.R_accel, "rad^2", "accelerometer-tilt variance moving at |w| = 0"),
@@ -227,7 +232,8 @@ def _estimator_sections(est: EstimatorDesign) -> dict:
             "bias_psd": _leaf(t.bias_psd, "rad^2/s^3", "q_b"),
             "K_ss": _leaf(t.K_ss, "SI", "steady-state Kalman gain (3, 2), columns (gyro, accel), moving"),
             "P_ss": _leaf(t.P_ss, "SI", "steady-state posterior covariance, moving"),
-            "K_ss_still": _leaf(t.K_ss_still, "SI", "steady-state Kalman gain at rest"),
+            "K_ss_still": _leaf(t.K_ss_still, "SI", "steady-state Kalman gain at rest, columns (gyro, accel)"),
+            "K_ss_still_zero_rate": _leaf(t.K_ss_still_zero_rate, "SI", "steady-state gain of the zero-rate update at rest"),
             "P_ss_still": _leaf(t.P_ss_still, "SI", "steady-state posterior covariance at rest"),
             "bandwidth": _leaf(t.bandwidth, "Hz", "-3 dB of theta_acc -> theta_hat, moving (null: not found)"),
             "bandwidth_still": _leaf(t.bandwidth_still, "Hz", "-3 dB of theta_acc -> theta_hat at rest (null: not found)"),
@@ -324,6 +330,7 @@ _SUPERVISOR_DOCS = {
     "rate_window_s": ("s", "rate limiting after the switch (inclusive: while t < rate_window_s + 1.5 dt)"),
     "torque_rate_limit": ("N m/s", "per motor, within rate_window_s"),
     "brake_rate": ("rad/s^2", "yaw braking of the balance reference"),
+    "calibration_s": ("s", "estimator still this long in a row before SPIN_UP -> TILT_UP (gyro-bias calibration)"),
 }
 
 

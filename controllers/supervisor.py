@@ -6,7 +6,8 @@ minimum dwell time, and the thresholds have hysteresis (handover inside 10°, fa
 the supervisor cannot chatter::
 
     LYING    → SPIN_UP   after dwell_s                                  (power on / after a fall)
-    SPIN_UP  → TILT_UP   ω_f ≥ spin_up_fraction · ω_f,nom  and  |θ̂̇| < rest_rate
+    SPIN_UP  → TILT_UP   ω_f ≥ spin_up_fraction · ω_f,nom  and  |θ̂̇| < rest_rate  and the
+                         estimator has reported the body still for calibration_s in a row
     TILT_UP  → BALANCE   handover guard (below)
     TILT_UP  → FALLEN    no handover within tilt_timeout_s
     BALANCE  → FALLEN    |θ̂| > fall_angle, or |Ω̂| > runaway_yaw_rate (the wheels have lost
@@ -32,6 +33,14 @@ is finally clipped to the motor torque limits; the unclipped command is reported
 saturation metric.
 
 The supervisor keeps the position estimate ŝ = ∫ v̂ dt (reset to 0 at each handover).
+
+Gyro calibration before the tilt-up: the tilt-up runs ≈ 3 s on the gyro (the accelerometer sees
+O's acceleration and the hull's impacts), so a gyro-bias error b̃ left at its start reaches the
+handover as ≈ 3 s · b̃ of pitch error (0.5 °/s of turn-on bias would be 1.5°).  The estimator
+calibrates the bias while its rest detector reports the body still (controllers/estimators.py:
+zero-rate update, σ_b ≈ 0.55 mrad/s after 0.5 s, 0.1° over the tilt-up); ``calibration_s`` of
+continuous "still" is required before SPIN_UP may end.  A body that never comes to rest stays in
+SPIN_UP.
 """
 from __future__ import annotations
 
@@ -84,6 +93,7 @@ class SupervisorSettings:
     rate_window_s: float = 0.2                   #: s, rate limiting after the switch
     torque_rate_limit: float = 20.0              #: N m/s per motor, within rate_window_s
     brake_rate: float = 0.4                      #: rad/s², yaw braking in BALANCE (its gyroscopic pitch moment H·Ω̇ leans the body)
+    calibration_s: float = 0.5                   #: s, estimator "still" this long in a row before SPIN_UP → TILT_UP (gyro-bias calibration)
 
     def __post_init__(self):
         if not isinstance(self.handover_rule, HandoverRule):
@@ -91,7 +101,7 @@ class SupervisorSettings:
                                   f"expected one of {[r.value for r in HandoverRule]}")
         for name in ("switch_angle", "spin_up_fraction", "rest_rate", "fall_angle", "lying_angle", "runaway_yaw_rate", "dwell_s",
                      "rest_dwell_s", "tilt_timeout_s", "blend_s", "rate_window_s", "torque_rate_limit",
-                     "brake_rate"):
+                     "brake_rate", "calibration_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise SupervisorError(f"SupervisorSettings.{name} = {v!r}: must be a finite number > 0")
@@ -127,6 +137,7 @@ class Supervisor:
         self.mode = np.full(n, int(mode), np.int8)
         self.t_mode = np.zeros(n)
         self.t_rest = np.zeros(n)
+        self.t_still = np.zeros(n)
         self.s_hat = np.zeros(n)
         self.u_prev = np.zeros((n, 3))
 
@@ -153,11 +164,14 @@ class Supervisor:
         else:
             guard = np.abs(est.theta) <= st.switch_angle
         self.t_rest = np.where(at_rest & (np.abs(est.theta) > st.lying_angle), self.t_rest + dt, 0.0)
+        # time the estimator has reported the body still, in a row (gyro-bias calibration)
+        self.t_still = np.where(est.still, self.t_still + dt, 0.0)
+        calibrated = self.t_still >= st.calibration_s
 
         new = mode.copy()
         new[(mode == Mode.LYING) & dwell] = Mode.SPIN_UP
         spun = flywheel_speed >= st.spin_up_fraction * p.flywheel_speed
-        new[(mode == Mode.SPIN_UP) & dwell & spun & at_rest] = Mode.TILT_UP
+        new[(mode == Mode.SPIN_UP) & dwell & spun & at_rest & calibrated] = Mode.TILT_UP
         handover = (mode == Mode.TILT_UP) & dwell & guard
         new[handover] = Mode.BALANCE
         new[(mode == Mode.TILT_UP) & (self.t_mode >= st.tilt_timeout_s) & ~guard] = Mode.FALLEN

@@ -157,6 +157,7 @@ class _Est:
         self.theta, self.theta_dot = theta, theta_dot
         self.yaw_rate = np.full(n, yaw_rate)
         self.forward_speed = np.zeros(n)
+        self.still = np.ones(n, bool)        # the rest detector's flag: gyro calibrated before TILT_UP
 
 
 def test_supervisor_cannot_chatter_on_a_noisy_guard(design):

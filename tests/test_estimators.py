@@ -9,7 +9,8 @@
 * Front end: compensation removes the rotation-induced acceleration; magnitude and clipping rejection.
 * The issue-6 table targets on the multibody tilt-up (plants/multibody via plant_truth) and the
   synthetic balancing truth; the accelerometer-trusting filter without compensation is worse.
-* Gyro saturation flagged and counted; bias converges lying still.
+* Gyro saturation flagged and counted; bias converges lying still; the zero-rate update's bias
+  variance is its closed form; the rest detector forgets a shock and sees a rocking body.
 """
 from __future__ import annotations
 
@@ -124,17 +125,18 @@ def test_kf_step_matches_filterpy_on_the_same_sequence():
     x0 = np.array([[0.1, 0.0, 0.0], [-0.1, 0.2, 0.005]])
     st = kf_initial(n, d, x0[:, 0], x0[:, 1], x0[:, 2])
     xs, Ps = np.empty((K, n, 3)), np.empty((K, n, 3, 3))
+    assert d.R_zero_rate > 0        # the zero-rate row joins the update where still
     for k in range(K):
-        st, _ = kf_step(st, gyro[k], gyro_ok[k], acc[k], acc_ok[k], r_a[k], d)
+        st, _ = kf_step(st, gyro[k], gyro_ok[k], acc[k], acc_ok[k], r_a[k], d, still[k])
         xs[k], Ps[k] = st.x, st.P
-    xr, Pr = kalman_filterpy_reference(d, gyro, gyro_ok, acc, acc_ok, r_a, x0)
+    xr, Pr = kalman_filterpy_reference(d, gyro, gyro_ok, acc, acc_ok, r_a, x0, still=still)
     np.testing.assert_allclose(xs, xr, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(Ps, Pr, rtol=1e-8, atol=1e-18)
 
 
 def test_steady_state_gain_is_the_dare_solution():
     # A bias PSD large enough that the recursion converges in a few thousand steps.
-    d = design_kalman(V, bias_psd=1e-4, unmodelled_accel=0.5)
+    d = design_kalman(V, bias_psd=1e-4, unmodelled_accel=0.5, zero_rate_std=0.0)
     st = kf_initial(1, d, 0.0)
     r_a = np.full(1, d.R_accel)
     for _ in range(20000):
@@ -151,13 +153,35 @@ def test_steady_state_gain_is_the_dare_solution():
     assert d.K_ss_still[0, 1] > d.K_ss[0, 1] and d.bandwidth_still > d.bandwidth
 
 
+def test_steady_state_at_rest_with_the_zero_rate_update_is_the_dare_solution():
+    d = design_kalman(V, bias_psd=1e-4)
+    st = kf_initial(1, d, 0.0)
+    r_a, yes = np.full(1, d.R_accel_still), np.ones(1, bool)
+    for _ in range(20000):
+        prior_P = d.F @ st.P[0] @ d.F.T + d.Q
+        st, _ = kf_step(st, np.zeros(1), yes, np.zeros(1), yes, r_a, d, still=yes)
+    # recursion with three sequential updates vs the DARE with the three rows (gyro, accel, zero rate)
+    np.testing.assert_allclose(st.P[0], d.P_ss_still, rtol=1e-6)
+    H = np.array([[0.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    R = np.diag([d.R_gyro, d.R_accel_still, d.R_zero_rate])
+    K = prior_P @ H.T @ np.linalg.inv(H @ prior_P @ H.T + R)
+    np.testing.assert_allclose(np.column_stack([d.K_ss_still, d.K_ss_still_zero_rate]), K, rtol=1e-6, atol=1e-12)
+    # With θ̇ pinned to 0, z_g − z_0 measures the random-walk bias with variance R = R_g + R_0 per step:
+    # the scalar steady state P = (−q + √(q² + 4qR))/2, q = q_b Δt (the accelerometer adds a little)
+    q, R1 = d.bias_psd * d.dt, d.R_gyro + d.R_zero_rate
+    assert d.P_ss_still[2, 2] == pytest.approx((-q + math.sqrt(q * q + 4 * q * R1)) / 2, rel=0.01)
+    off = design_kalman(V, bias_psd=1e-4, zero_rate_std=0.0)
+    assert d.P_ss_still[2, 2] < off.P_ss_still[2, 2]
+
+
 def test_kalman_bandwidth_is_the_minus_3db_point():
     d = design_kalman(V)
-    for K, bw in ((d.K_ss, d.bandwidth), (d.K_ss_still, d.bandwidth_still)):
-        H = np.array([[0.0, 1.0, 1.0], [1.0, 0.0, 0.0]])
+    rows = np.array([[0.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])     # gyro, accel, zero rate
+    for K, bw in ((d.K_ss, d.bandwidth), (np.column_stack([d.K_ss_still, d.K_ss_still_zero_rate]), d.bandwidth_still)):
+        H = rows[:K.shape[1]]
         A = (np.eye(3) - K @ H) @ d.F
         # x_k = A x_{k−1} + K z_k, output θ̂ = e₁ᵀ x_k: D = e₁ᵀ K
-        sys = control.ss(A, A @ K[:, 1:], np.array([[1.0, 0, 0]]), K[:1, 1:], d.dt)
+        sys = control.ss(A, A @ K[:, 1:2], np.array([[1.0, 0, 0]]), K[:1, 1:2], d.dt)
         g = lambda f: abs(sys(np.exp(2j * np.pi * f * d.dt)))
         assert g(bw) / g(1e-6) == pytest.approx(1 / math.sqrt(2), abs=0.01)
 
@@ -349,6 +373,62 @@ def test_kalman_bias_error_is_within_its_covariance():
     sd = np.sqrt(st.tilt.P[:, 2, 2])
     z = (e.gyro_bias - rec.gyro_bias[-1, :, 1]) / sd
     assert np.all(np.abs(z) < 4.0), z
+
+
+def test_zero_rate_update_calibrates_the_bias_in_a_second():
+    """Lying still 1 s: with the zero-rate update the bias variance is the closed form (R_g + R_0)/N over
+    the N still steps (the gyro reading is the bias), the error is within it, and it is several times
+    smaller than the accelerometer-only calibration's."""
+    rec = sense(still_truth(V, theta=math.pi / 2, duration=1.0), V, trial_generators(69, 16))
+    out = {}
+    for name, opts in (("zaru", {}), ("accel only", {"zero_rate_std": 0.0})):
+        d = design_estimator(V, tilt_options=opts)
+        st, n_still = estimator_initial(d, 16), np.zeros(16)
+        for k in range(len(rec.t)):
+            st, e = estimator_step(st, rec.sample(k), d)
+            n_still += e.still
+        out[name] = (e.gyro_bias - rec.gyro_bias[-1, :, 1], np.sqrt(st.tilt.P[:, 2, 2]), n_still, d.tilt)
+    err, sd, n_still, t = out["zaru"]
+    assert n_still.min() > 250                               # still after the detector's 0.25 s
+    np.testing.assert_allclose(sd, np.sqrt((t.R_gyro + t.R_zero_rate) / n_still), rtol=0.05)
+    assert np.all(np.abs(err / sd) < 4.0)
+    rms = lambda e: float(np.sqrt(np.mean(e * e)))
+    assert rms(err) < 0.4 * rms(out["accel only"][0]), (rms(err), rms(out["accel only"][0]))   # measured 0.17 vs 0.84 mrad/s
+
+
+def _front_end_run(fe, gyro, accel):
+    st = front_end_initial(1)
+    still, means = np.zeros(len(gyro), bool), np.empty((len(gyro), 3))
+    z = np.zeros(1, bool)
+    for k in range(len(gyro)):
+        st, tm = front_end_step(st, gyro[k][None], accel[k][None], np.zeros(1), np.zeros(1), z, z, fe)
+        still[k], means[k] = tm.still[0], st.mean_gyro[0]
+    return still, means
+
+
+def test_rest_detector_forgets_a_shock_and_sees_an_oscillation():
+    # uncompensated, so that the shock ends on a known sample (compensating, the differenced gyro's
+    # low-pass carries the rate step for a few more samples)
+    fe = design_front_end(V, compensate=False)
+    rng = np.random.default_rng(70)
+    K, dt = 1000, fe.dt
+    sg, sa = fe.still_rate_dev / 6, fe.still_accel_dev / 6           # one control sample's noise per axis
+    gyro = 0.01 + sg * rng.standard_normal((K, 3))                   # a turn-on bias of 0.01 rad/s
+    accel = np.array([-9.81, 0.0, 0.0]) + sa * rng.standard_normal((K, 3))   # lying, θ = π/2
+    k0, k1 = 100, 125                                                # a 50 ms shock: the body drops onto its hull
+    accel[k0:k1, 0] += 5.0
+    gyro[k0:k1, 1] += 0.5
+    still, means = _front_end_run(fe, gyro, accel)
+    # the means are the plain means of the samples since the shock, until the exponential takes over
+    m = np.arange(1, fe.still_mean_cap + 1)
+    np.testing.assert_allclose(means[k1 + m - 1], np.cumsum(gyro[k1:], axis=0)[m - 1] / m[:, None], rtol=1e-12)
+    # still exactly still_steps after the shock (the definition), and from then on
+    assert not still[k0:k1 + fe.still_steps - 1].any() and still[k1 + fe.still_steps - 1:].all()
+    # an oscillation inside the level bound |ω| < still_rate (a rocking body) is never still
+    t = np.arange(K) * dt
+    rock = gyro.copy()
+    rock[:, 1] += 0.05 * np.sin(2 * np.pi * 1.5 * t)
+    assert not _front_end_run(fe, rock, accel)[0].any()
 
 
 # --- export and validation -------------------------------------------------------------------------

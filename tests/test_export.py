@@ -96,7 +96,7 @@ def _locate(name):
 
 
 _FIELDS = {"front_end": {"gravity", "compensate", "encoder_accel", "reject", "reject_threshold", "still_rate",
-                         "still_accel", "still_rate_dev", "still_accel_dev", "still_steps"},
+                         "still_accel", "still_rate_dev", "still_accel_dev", "still_steps", "still_mean_cap"},
            "wheels": {"wheel_radius", "half_track", "count_to_rad", "k_yaw"}}
 
 

@@ -144,6 +144,7 @@ static void kf_update(tiltup_real x[3], tiltup_real P[9], tiltup_real z, const t
 typedef struct {
     tiltup_real theta, theta_dot, yaw_rate, forward_speed;
     int32_t accel_rejected;
+    int32_t still;                /* the rest detector's flag (gyro-bias calibration) */
 } estimate;
 
 static void estimator_step(tiltup_state *s, const tiltup_sensor_input *in, estimate *e)
@@ -152,8 +153,8 @@ static void estimator_step(tiltup_state *s, const tiltup_sensor_input *in, estim
     const tiltup_real *p = TILTUP_FRONT_END_LEVER_ARM;
     tiltup_real theta_post, bias, gyro_c[3], theta_prior, theta_gyro, m[3], v_hat;
     tiltup_real alpha_raw[3], vd_raw, f[3], a1[3], a2[3], a3[3], theta_acc, mag_err, rate_norm, dg[3], da[3];
-    tiltup_real th, thd, om_g, om_e;
-    int32_t gsat = in->gyro_saturated != 0, asat = in->accel_saturated != 0, rejected, quiet;
+    tiltup_real th, thd, om_g, om_e, c_m;
+    int32_t gsat = in->gyro_saturated != 0, asat = in->accel_saturated != 0, rejected, level, quiet;
     int32_t still;
     int i;
     (void)theta_prior;
@@ -227,24 +228,27 @@ static void estimator_step(tiltup_state *s, const tiltup_sensor_input *in, estim
 #if TILTUP_FRONT_END_COMPENSATE
     if (gsat) rejected = 1;
 #endif
-    /* slow means (first sample: mean = value): mean <- mean + c_s (value - mean) */
+    /* running means since the body was last moving (n samples; n = 0 on the first sample and after a
+     * level violation):  c = max(c_s, 1/(n + 1));  mean <- mean + c (value - mean) */
+    c_m = rmax(TILTUP_FRONT_END_STILL_MEAN_COEFF, R(1.0) / (tiltup_real)(s->fe_mean_count + 1));
     for (i = 0; i < 3; i++) {
-        s->fe_mean_gyro[i] = s->primed ? s->fe_mean_gyro[i] + TILTUP_FRONT_END_STILL_MEAN_COEFF
-                                                              * (gyro_c[i] - s->fe_mean_gyro[i]) : gyro_c[i];
-        s->fe_mean_accel[i] = s->primed ? s->fe_mean_accel[i] + TILTUP_FRONT_END_STILL_MEAN_COEFF
-                                                                * (in->accel[i] - s->fe_mean_accel[i]) : in->accel[i];
+        s->fe_mean_gyro[i] = s->fe_mean_gyro[i] + c_m * (gyro_c[i] - s->fe_mean_gyro[i]);
+        s->fe_mean_accel[i] = s->fe_mean_accel[i] + c_m * (in->accel[i] - s->fe_mean_accel[i]);
         dg[i] = gyro_c[i] - s->fe_mean_gyro[i];
         da[i] = in->accel[i] - s->fe_mean_accel[i];
     }
     rate_norm = norm3(gyro_c);
-    /* quiet = |w| < w_still and |e_g| < e_still and |w - mean| < dw and |f - mean| < df and not rejected */
-    quiet = rate_norm < TILTUP_FRONT_END_STILL_RATE && R_FABS(mag_err) < TILTUP_FRONT_END_STILL_ACCEL
-            && norm3(dg) < TILTUP_FRONT_END_STILL_RATE_DEV && norm3(da) < TILTUP_FRONT_END_STILL_ACCEL_DEV
-            && !rejected;
+    /* level = |w| < w_still and |e_g| < e_still and not rejected;
+     * quiet = level and |w - mean| < dw and |f - mean| < df */
+    level = rate_norm < TILTUP_FRONT_END_STILL_RATE && R_FABS(mag_err) < TILTUP_FRONT_END_STILL_ACCEL && !rejected;
+    quiet = level && norm3(dg) < TILTUP_FRONT_END_STILL_RATE_DEV && norm3(da) < TILTUP_FRONT_END_STILL_ACCEL_DEV;
     /* n_q = quiet ? min(n_q + 1, N_still) : 0;  still = n_q >= N_still */
     s->fe_quiet_steps = quiet ? (s->fe_quiet_steps + 1 < TILTUP_FRONT_END_STILL_STEPS
                                  ? s->fe_quiet_steps + 1 : TILTUP_FRONT_END_STILL_STEPS) : 0;
     still = s->fe_quiet_steps >= TILTUP_FRONT_END_STILL_STEPS;
+    /* n = level ? min(n + 1, n_cap) : 0  (moving restarts the means) */
+    s->fe_mean_count = level ? (s->fe_mean_count + 1 < TILTUP_FRONT_END_STILL_MEAN_CAP
+                                ? s->fe_mean_count + 1 : TILTUP_FRONT_END_STILL_MEAN_CAP) : 0;
     for (i = 0; i < 3; i++) s->fe_prev_gyro[i] = gyro_c[i];
     s->fe_prev_speed = v_hat;
 
@@ -262,6 +266,9 @@ static void estimator_step(tiltup_state *s, const tiltup_sensor_input *in, estim
         if (!gsat) kf_update(s->kf_x, s->kf_P, in->gyro[1], TILTUP_KALMAN_H_GYRO, TILTUP_KALMAN_R_GYRO, 0);
         /* accelerometer-tilt update z_a = theta (skipped when rejected) */
         if (!rejected) kf_update(s->kf_x, s->kf_P, theta_acc, TILTUP_KALMAN_H_ACCEL, r_a, 1);
+        /* zero-rate update z_0 = theta_dot = 0 while still (variance R_0; R_0 = 0: off) */
+        if (still && TILTUP_KALMAN_R_ZERO_RATE > R(0.0))
+            kf_update(s->kf_x, s->kf_P, R(0.0), TILTUP_KALMAN_H_ZERO_RATE, TILTUP_KALMAN_R_ZERO_RATE, 0);
         th = s->kf_x[0];
         thd = s->kf_x[1];
     }
@@ -300,6 +307,7 @@ static void estimator_step(tiltup_state *s, const tiltup_sensor_input *in, estim
     e->yaw_rate = om_g - s->yaw_offset;
     e->forward_speed = v_hat;
     e->accel_rejected = rejected;
+    e->still = still;
 }
 
 /* ---- 2. tilt-up law (controllers/tiltup.py) ---------------------------------------------- */
@@ -451,6 +459,7 @@ void tiltup_init(tiltup_state *s)
     s->fe_prev_speed = R(0.0);
     s->fe_fwd_accel = R(0.0);
     s->fe_quiet_steps = 0;
+    s->fe_mean_count = 0;
 #if TILTUP_ESTIMATOR_TILT_FILTER == TILTUP_TILT_KALMAN
     for (i = 0; i < 9; i++) s->kf_P[i] = TILTUP_KALMAN_P0[i];
 #else
@@ -466,6 +475,7 @@ void tiltup_init(tiltup_state *s)
     s->mode = TILTUP_MODE_LYING;
     s->mode_steps = 0;
     s->rest_steps = 0;
+    s->still_steps = 0;
     s->s_hat = R(0.0);
     s->yaw_integral = R(0.0);
     s->pitch_integral = R(0.0);
@@ -478,7 +488,7 @@ void tiltup_step(tiltup_state *s, const tiltup_sensor_input *in, tiltup_output *
     const tiltup_real dt = TILTUP_CONTROL_DT;
     estimate e;
     tiltup_real wf = in->flywheel_speed, xb[NX], xt[NX], V, rho, law_raw[NU], om_c, raw[NU], cmd[NU];
-    int32_t mode, next, dwell, at_rest, guard, spun, handover, changed, in_bal;
+    int32_t mode, next, dwell, at_rest, guard, spun, handover, changed, in_bal, calibrated;
     int i;
 
     estimator_step(s, in, &e);
@@ -499,13 +509,16 @@ void tiltup_step(tiltup_state *s, const tiltup_sensor_input *in, tiltup_output *
     guard = R_FABS(e.theta) <= TILTUP_SUPERVISOR_SWITCH_ANGLE;
 #endif
     s->rest_steps = (at_rest && R_FABS(e.theta) > TILTUP_SUPERVISOR_LYING_ANGLE) ? step_count(s->rest_steps) : 0;
+    /* steps the estimator has reported the body still, in a row (gyro-bias calibration) */
+    s->still_steps = e.still ? step_count(s->still_steps) : 0;
+    calibrated = s->still_steps >= TILTUP_SUPERVISOR_CALIBRATION_STEPS;
 
     /* transitions, all on the mode before this step (mutually exclusive) */
     next = mode;
     spun = wf >= TILTUP_SUPERVISOR_SPIN_UP_FRACTION * TILTUP_LAW_FLYWHEEL_SPEED;
     handover = mode == TILTUP_MODE_TILT_UP && dwell && guard;
     if (mode == TILTUP_MODE_LYING && dwell) next = TILTUP_MODE_SPIN_UP;
-    if (mode == TILTUP_MODE_SPIN_UP && dwell && spun && at_rest) next = TILTUP_MODE_TILT_UP;
+    if (mode == TILTUP_MODE_SPIN_UP && dwell && spun && at_rest && calibrated) next = TILTUP_MODE_TILT_UP;
     if (handover) next = TILTUP_MODE_BALANCE;
     if (mode == TILTUP_MODE_TILT_UP && s->mode_steps >= TILTUP_SUPERVISOR_TILT_TIMEOUT_STEPS && !guard)
         next = TILTUP_MODE_FALLEN;

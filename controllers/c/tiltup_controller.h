@@ -46,9 +46,10 @@ typedef struct {
     tiltup_real fe_alpha[3];      /* rad/s^2, low-passed angular acceleration */
     tiltup_real fe_prev_speed;    /* m/s */
     tiltup_real fe_fwd_accel;     /* m/s^2, low-passed forward acceleration */
-    tiltup_real fe_mean_gyro[3];  /* rad/s, slow mean for the rest detector */
+    tiltup_real fe_mean_gyro[3];  /* rad/s, running mean for the rest detector */
     tiltup_real fe_mean_accel[3]; /* m/s^2 */
     int32_t fe_quiet_steps;       /* consecutive quiet steps, capped at still_steps */
+    int32_t fe_mean_count;        /* samples in the running means since the level bounds failed (capped) */
     /* tilt filter: Kalman (theta, theta_dot, bias) + covariance, or complementary */
     tiltup_real kf_x[3];
     tiltup_real kf_P[9];
@@ -64,6 +65,7 @@ typedef struct {
     int32_t mode;                 /* TILTUP_MODE_* */
     int32_t mode_steps;           /* control steps since the last mode change (capped) */
     int32_t rest_steps;           /* control steps at rest beyond the lying angle (capped) */
+    int32_t still_steps;          /* control steps the estimator has reported the body still, in a row (capped) */
     tiltup_real s_hat;            /* m, integrated forward speed */
     tiltup_real u_prev[3];        /* N m, last command sent */
     tiltup_real yaw_integral;     /* rad, tilt-up law yaw-error integral */
