@@ -67,7 +67,8 @@ with the wheel motors as speed servos (the plant's servo gains, the wheel torque
 friction cone) until lift-off and θ ≤ θ_s.  ENERGY starts from the TIME solution (primal and
 dual): from the servo guess it strayed into hovering on the hull edge and stalled.  Hessian: for
 TIME ipopt's L-BFGS (measured: the same optimum in ~150 iterations and ~5 s, against ~30 s with
-the exact Hessian), for ENERGY the exact one (L-BFGS hit 500 iterations).
+the exact Hessian), for ENERGY the exact one (L-BFGS hit 500 iterations); a failed L-BFGS solve
+is repeated once with the exact Hessian, counted in ``fallbacks`` and listed in ``solver_log``.
 
 A solver failure (infeasible, iteration or time cap, restoration failure) is not an exception:
 the result carries ipopt's ``status`` and ``success = False``, with the last iterate for
@@ -383,6 +384,8 @@ class TiltupTrajectory:
     constraint_violation: float    #: ipopt's primal infeasibility at the returned iterate
     solve_time: float              #: s, wall time of the solve(s)
     initial_guess: str = ""        #: where the solve started
+    solver_log: str = ""           #: every ipopt run: objective, Hessian, status, iterations
+    fallbacks: int = 0             #: failed L-BFGS solves repeated with the exact Hessian
     settings: dict = field(default_factory=dict)   #: OptimiserSettings.to_json() used
 
     # --- derived figures -------------------------------------------------------------------
@@ -456,7 +459,8 @@ class TiltupTrajectory:
                "peak_yaw_rate": self.peak_yaw_rate, "mean_yaw_rate": self.mean_yaw_rate,
                "liftoff_yaw_rate": self.liftoff_yaw_rate,
                "peak_wheel_speed": self.peak_wheel_speed, "mean_wheel_speed": self.mean_wheel_speed,
-               "initial_guess": self.initial_guess, "time_bounds_active": list(self.time_bounds_active)}
+               "initial_guess": self.initial_guess, "solver_log": self.solver_log, "fallbacks": self.fallbacks,
+               "time_bounds_active": list(self.time_bounds_active)}
         out.update({k: float(getattr(self, k)) for k in _SCALARS})
         return out
 
@@ -490,6 +494,7 @@ class TiltupTrajectory:
                 "state_names": list(S.STATE_NAMES), "state_units": list(S.STATE_UNITS),
                 "input_names": list(S.INPUT_NAMES), "input_units": list(S.INPUT_UNITS),
                 **{k: _finite_or_none(getattr(self, k)) for k in _SCALARS}, "initial_guess": self.initial_guess,
+                "solver_log": self.solver_log, "fallbacks": self.fallbacks,
                 "settings": self.settings}
 
     def to_json(self, path) -> Path:
@@ -578,10 +583,12 @@ class TiltupTrajectory:
             a.setflags(write=False)
         ph = ph.astype(int)
         ph.setflags(write=False)
-        guess = meta.get("initial_guess", "")
-        if not isinstance(guess, str):
-            raise TrajectoryError(f"{src}: initial_guess = {guess!r}: must be a string")
-        return cls(t=t, x=x, u=u, phase=ph, initial_guess=guess, settings=dict(meta.get("settings") or {}), **kw)
+        for k, typ, default in (("initial_guess", str, ""), ("solver_log", str, ""), ("fallbacks", int, 0)):
+            val = meta.get(k, default)
+            if not isinstance(val, typ) or isinstance(val, bool):
+                raise TrajectoryError(f"{src}: {k} = {val!r}: must be a {typ.__name__}")
+            kw[k] = val
+        return cls(t=t, x=x, u=u, phase=ph, settings=dict(meta.get("settings") or {}), **kw)
 
 
 def _finite_or_none(v):
@@ -824,12 +831,8 @@ def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
              "acceptable_tol": st.acceptable_tol, "acceptable_iter": 10, "max_cpu_time": st.max_cpu_time,
              "mu_strategy": st.mu_strategy}
 
-    def solve(goal: Objective, warm: bool):
+    def solve(goal: Objective, warm: bool, hess: str):
         opti.minimize(goals[goal])
-        # Measured on the reference vehicle: L-BFGS solves TIME in ~150 cheap iterations (5 s, the
-        # exact Hessian costs 10× per iteration for the same solution) but stalls on ENERGY, whose
-        # objective is curved in the torques; the exact Hessian converges there.
-        hess = st.hessian if st.hessian != "auto" else ("limited-memory" if goal is Objective.TIME else "exact")
         opts = dict(ipopt, hessian_approximation=hess)
         if warm:
             # From a solved neighbour: keep its multipliers and start the barrier small.
@@ -842,22 +845,44 @@ def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
             # Opti raises on every non-success return status; that status is what the caller gets.
             sol = opti.debug
         stats = opti.stats()
-        return sol, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1)), stats
+        status = str(stats.get("return_status", "unknown"))
+        it = int(stats.get("iter_count", -1))
+        log.append(f"{goal.value}: {hess} Hessian, {status} ({it} iterations)")
+        return sol, status, it, stats
 
+    def solve_auto(goal: Objective, warm: bool):
+        """``hessian = auto``: L-BFGS for TIME (measured: the same optimum in ~150 iterations and ~5 s,
+        against ~30 s with the exact Hessian), exact for ENERGY (L-BFGS hit 500 iterations); a failed
+        L-BFGS solve is repeated once with the exact Hessian from its last iterate (on the paper
+        prototype that turns an iteration cap into ipopt's local-infeasibility verdict)."""
+        nonlocal fallbacks
+        if st.hessian != "auto":
+            return solve(goal, warm, st.hessian)
+        hess = "limited-memory" if goal is Objective.TIME else "exact"
+        sol, status, it, stats = solve(goal, warm, hess)
+        if status in SUCCESS_STATUSES or hess == "exact":
+            return sol, status, it, stats
+        fallbacks += 1
+        opti.set_initial(sol.value_variables())
+        sol, status, it2, stats = solve(goal, False, "exact")
+        return sol, status, it + it2, stats
+
+    log: list[str] = []
+    fallbacks = 0
     t0 = time.perf_counter()
     iters = 0
     if obj is Objective.ENERGY and initial is None:
         # The energy problem from the servo guess strays into the hull-hovering region and stalls
         # there; from the time-optimal trajectory (feasible) it converges.
-        sol, status0, it0, _ = solve(Objective.TIME, warm=False)
+        sol, status0, it0, _ = solve_auto(Objective.TIME, warm=False)
         iters += it0
         start = f"time-optimal solve ({status0}, {it0} iterations) from {start}"
         if status0 in SUCCESS_STATUSES:
             opti.set_initial(sol.value_variables())
             opti.set_initial(opti.lam_g, sol.value(opti.lam_g))
-        sol, status, it, stats = solve(obj, warm=status0 in SUCCESS_STATUSES)
+        sol, status, it, stats = solve_auto(obj, warm=status0 in SUCCESS_STATUSES)
     else:
-        sol, status, it, stats = solve(obj, warm=False)
+        sol, status, it, stats = solve_auto(obj, warm=False)
     iters += it
     wall = time.perf_counter() - t0
     inf_pr = stats.get("iterations", {}).get("inf_pr", [])
@@ -866,7 +891,8 @@ def optimise_tiltup(vehicle, *, objective: Objective | str = Objective.TIME,
     z2 = np.asarray(sol.value(Z2)).reshape(5, N2 + 1)
     u = np.asarray(sol.value(U)).reshape(S.NU, N).T
     return _build_result(pm, obj, st, status, iters, viol, wall, float(sol.value(goals[obj])), z1, z2, u,
-                         float(sol.value(T1)), float(sol.value(T2)), M1, M2, wf0, tau_max, start)
+                         float(sol.value(T1)), float(sol.value(T2)), M1, M2, wf0, tau_max, start,
+                         "; ".join(log), fallbacks)
 
 
 def _guess_from(traj: "TiltupTrajectory", N1: int, N2: int, st: OptimiserSettings):
@@ -889,7 +915,8 @@ def _touching_rows(pm: PhaseModel) -> list[int]:
     return [i for i, c in enumerate(allc) if any(np.allclose(c, t) for t in pm.corners)]
 
 
-def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T2, M1, M2, wf0, tau_max, start):
+def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T2, M1, M2, wf0, tau_max, start,
+                  solver_log, fallbacks):
     """Full states, positions and the checked figures of a solution (evaluated anew, not taken from the NLP)."""
     v = pm.vehicle
     N1, N2 = z1.shape[1] - 1, z2.shape[1] - 1
@@ -953,7 +980,7 @@ def _build_result(pm, obj, st, status, iters, viol, wall, objv, z1, z2, u, T1, T
         max_torque_use=float(np.max(np.abs(u) / tau_max)), max_speed_use=float(np.max(np.abs(ws) / w_lim)),
         max_friction_use=float(max(fric)), min_normal_load=float(min(normals)),
         min_hull_clearance=float(np.min(clear[N1:])), constraint_violation=viol, solve_time=wall,
-        initial_guess=start, settings=st.to_json())
+        initial_guess=start, solver_log=solver_log, fallbacks=fallbacks, settings=st.to_json())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -206,10 +206,17 @@ def test_best_yaw_rate_is_reported_and_lift_off_obeys_the_moment_balance(time_tr
 # --- infeasible vehicle ------------------------------------------------------------------------
 
 def test_infeasible_vehicle_is_a_status_not_an_exception():
-    traj = optimise_tiltup("paper-prototype", settings=OptimiserSettings(max_iter=40))
+    """The paper's prototype cannot stand up (physics notes): a failed solve, counted fallback and all.
+    (With the default 500 iterations ipopt ends Infeasible_Problem_Detected after ~750 iterations,
+    ~65 s; capped here.)"""
+    traj = optimise_tiltup("paper-prototype", settings=OptimiserSettings(max_iter=25))
     assert not traj.success
     assert traj.status not in SUCCESS_STATUSES
     assert traj.constraint_violation > 1e-3
+    # L-BFGS failed, so the exact Hessian was tried once from its last iterate; both runs are logged.
+    assert traj.fallbacks == 1
+    assert "limited-memory" in traj.solver_log and "exact" in traj.solver_log
+    assert traj.iterations == 50
     with pytest.raises(TrajectoryError, match="not solved"):
         traj.reference(0.1)
 
@@ -308,7 +315,8 @@ def test_cli_optimise_writes_files_and_prints_units(tmp_path, capsys):
     code = main(["optimise", "reference", "--objective", "time", "--out", str(out), "--plot", str(png)])
     text = capsys.readouterr().out
     assert code == 0, text
-    for needle in ("Solve_Succeeded", "final time T", " s", "deg | rad/s | rad/s", "of mu N", " J", "open-loop replay"):
+    for needle in ("Solve_Succeeded", "final time T", " s", "deg | rad/s | rad/s", "of mu N", " J", "open-loop replay",
+                   "0 exact-Hessian fallbacks"):
         assert needle in text
     back = TiltupTrajectory.from_file(out)
     assert back.success and back.final_theta <= THETA_MAX + 1e-6
@@ -317,10 +325,11 @@ def test_cli_optimise_writes_files_and_prints_units(tmp_path, capsys):
 
 def test_cli_infeasible_vehicle_exits_1_with_status(tmp_path, capsys):
     out = tmp_path / "pp.json"
-    code = main(["optimise", "paper-prototype", "--max-iter", "30", "--out", str(out)])
+    code = main(["optimise", "paper-prototype", "--max-iter", "10", "--out", str(out)])
     cap = capsys.readouterr()
     assert code == 1
     assert "no tilt-up found" in cap.out and "ipopt status" in cap.out and "cannot lift off" in cap.out
+    assert "solver runs:" in cap.out
     assert "Traceback" not in cap.out + cap.err
     assert not out.exists()
 

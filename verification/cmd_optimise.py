@@ -124,6 +124,7 @@ def run(args) -> int:
             print(f"vehicle {traj.vehicle}, objective {traj.objective}: no tilt-up found")
             print(f"ipopt status {traj.status} after {traj.iterations} iterations ({traj.solve_time:.1f} s), "
                   f"constraint violation {traj.constraint_violation:.3g} at the last iterate; nothing written")
+            print(f"solver runs: {traj.solver_log}")
             print(f"reduced-model analysis: {a.verdict}")
         return 1
     if not args.json:
@@ -145,7 +146,8 @@ def _print_table(traj, replay, replay_ok, settings, args):
     x0 = traj.x[0]
     rows = [
         ("vehicle | objective", f"{traj.vehicle} | {traj.objective}", ""),
-        ("ipopt status", f"{traj.status} ({traj.iterations} iterations, {traj.solve_time:.1f} s)", ""),
+        ("ipopt status", f"{traj.status} ({traj.iterations} iterations, {traj.solve_time:.1f} s, "
+         f"{traj.fallbacks} exact-Hessian fallbacks)", ""),
         ("initial guess", traj.initial_guess, ""),
         ("start: lying at rest, theta | flywheel", f"{deg(x0[S.THETA]):.2f} | {x0[S.FW_SPEED]:.1f}", "deg | rad/s"),
         ("flywheel spin-up before (analytic)", f"{traj.spin_up_time:.3f} s, {traj.spin_up_energy:.1f}", "J"),
