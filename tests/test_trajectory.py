@@ -203,6 +203,16 @@ def test_best_yaw_rate_is_reported_and_lift_off_obeys_the_moment_balance(time_tr
     assert Om * wf > 0
 
 
+def test_warm_start_from_a_stored_trajectory_returns_the_same_optimum(time_traj):
+    again = optimise_tiltup("reference", settings=FAST, initial=time_traj)
+    assert again.success
+    assert "time trajectory" in again.initial_guess
+    assert again.final_time == pytest.approx(time_traj.final_time, rel=1e-3)
+    assert again.iterations < time_traj.iterations
+    with pytest.raises(InputError, match="initial"):
+        optimise_tiltup("paper-prototype", settings=FAST, initial=time_traj)
+
+
 # --- infeasible vehicle ------------------------------------------------------------------------
 
 def test_infeasible_vehicle_is_a_status_not_an_exception():
@@ -325,6 +335,11 @@ def test_cli_optimise_writes_files_and_prints_units(tmp_path, capsys):
 
 def test_cli_infeasible_vehicle_exits_1_with_status(tmp_path, capsys):
     out = tmp_path / "pp.json"
+    code = main(["optimise", "paper-prototype", "--max-iter", "10", "--out", str(out), "--json"])
+    cap = capsys.readouterr()
+    assert code == 1
+    summary = json.loads(cap.out)                  # strict JSON (nan written as null)
+    assert summary["success"] is False and summary["status"] not in SUCCESS_STATUSES
     code = main(["optimise", "paper-prototype", "--max-iter", "10", "--out", str(out)])
     cap = capsys.readouterr()
     assert code == 1

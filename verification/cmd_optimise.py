@@ -117,7 +117,7 @@ def run(args) -> int:
                              "final_yaw_rate": float(replay.x[-1, S.YAW_RATE]),
                              "slipping_intervals": int(replay.slipping.sum()), "reaches": bool(replay_ok)}
     if args.json:
-        print(json.dumps(summary, indent=2, allow_nan=True))
+        print(json.dumps(_json_safe(summary), indent=2, allow_nan=False))
     if not traj.success:
         if not args.json:
             a = analyse(args.vehicle, flywheel_speed=settings.flywheel_speed)
@@ -139,6 +139,17 @@ def run(args) -> int:
         if not args.json:
             print(f"wrote {args.plot}")
     return 0 if replay_ok else 1
+
+
+def _json_safe(obj):
+    """nan / inf → null (strict JSON), recursively."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def _print_table(traj, replay, replay_ok, settings, args):
