@@ -293,6 +293,10 @@ def default_input_max(vehicle) -> np.ndarray:
     return np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
 
 
+#: m, default Bryson excursion of the base position s (see default_state_max)
+POSITION_EXCURSION = 2.0
+
+
 def default_state_max(vehicle, pitch_pole: float | None = None) -> np.ndarray:
     """Default Bryson excursions (6,) in balance-state units (module doc).  ``pitch_pole`` (rad/s) is the
     open-loop unstable pitch pole at Ω = 0; computed from the linearisation if not given."""
@@ -302,7 +306,10 @@ def default_state_max(vehicle, pitch_pole: float | None = None) -> np.ndarray:
         pitch_pole = float(np.max(np.linalg.eigvals(np.asarray(lin.continuous.A)).real))
     # θ̇_max = λ θ_s: the rate a fall from the handover angle builds up; 1 rad/s if the upright is not unstable.
     thd = pitch_pole * SWITCH_ANGLE if pitch_pole > 1e-9 else 1.0
-    return np.array([0.5, SWITCH_ANGLE, 0.25 * v.wheels.radius * v.motors.wheel.speed_limit, thd, 1.0,
+    # s: 2 m of base travel.  With 0.5 m the LQR pulled the base back to where the handover found it
+    # so hard that the body leaned 2–5° the other way 1 s later, failing the 2° settling band in 8 of
+    # 60 quick-campaign trials (replayed: 2 m settles them in 0.15–0.2 s).
+    return np.array([POSITION_EXCURSION, SWITCH_ANGLE, 0.25 * v.wheels.radius * v.motors.wheel.speed_limit, thd, 1.0,
                      0.2 * v.flywheel.nominal_speed])
 
 

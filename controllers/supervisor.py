@@ -92,7 +92,7 @@ class SupervisorSettings:
     blend_s: float = 0.15                        #: s, command blend into BALANCE
     rate_window_s: float = 0.2                   #: s, rate limiting after the switch
     torque_rate_limit: float = 20.0              #: N m/s per motor, within rate_window_s
-    brake_rate: float = 0.4                      #: rad/s², yaw braking in BALANCE (its gyroscopic pitch moment H·Ω̇ leans the body)
+    brake_rate: float = 0.3                      #: rad/s², yaw braking in BALANCE (its gyroscopic pitch moment H·Ω̇ leans the body)
     calibration_s: float = 0.5                   #: s, estimator "still" this long in a row before SPIN_UP → TILT_UP (gyro-bias calibration)
 
     def __post_init__(self):

@@ -64,7 +64,7 @@ def test_json_keys_and_values(reference_run):
         assert set(m) >= {"gain_margin_lower", "gain_margin_upper", "phase_margin_deg", "delay_margin_s"}
     assert data["margins"]["tau_wheel_left"]["delay_margin_s"] > 2 * 0.002
     # Validity angle pinned for the reference (5 % pitch error, 1 s, 1° steps).
-    assert data["validity_angle_deg"] == 25.0
+    assert data["validity_angle_deg"] == 31.0        # pinned (s excursion 2 m; 25° with 0.5 m)
     assert data["hold"]["nominal_held"] and data["hold"]["catch_held"]
     assert data["schedule"]["midpoints_unstable_elsewhere"] == 0
     assert data["schedule"]["nodes"] == 27
@@ -79,7 +79,7 @@ def test_full_default_design_end_to_end(capsys):
     s = data["schedule"]
     assert s["nodes"] == 264 and s["midpoints"] == 711
     assert s["midpoints_unstable_elsewhere"] == 0 and s["midpoints_stable"] >= 680
-    assert data["validity_angle_deg"] == 25.0 and data["checks_passed"] is True
+    assert data["validity_angle_deg"] == 31.0 and data["checks_passed"] is True
 
 
 def test_out_writes_the_artefact_atomically(reference_run):
@@ -126,7 +126,7 @@ def test_paper_prototype_designs_and_reports(capsys, tmp_path):
     assert data["pitch_pole"] == pytest.approx(10.2528, abs=1e-3)
     assert np.all(np.array(data["closed_loop_poles"])[:, 0] < 0)
     # Validity angle pinned for the paper prototype.
-    assert data["validity_angle_deg"] == 27.0
+    assert data["validity_angle_deg"] == 31.0        # pinned (27° with a 0.5 m s excursion)
     assert data["schedule"]["midpoints_unstable_elsewhere"] == 0
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from controllers.design import (BalanceDesign, DesignFileError, DesignSettings, design_balance, hold_check,
+from controllers.design import (POSITION_EXCURSION, BalanceDesign, DesignFileError, DesignSettings, design_balance, hold_check,
                                 load_design_settings)
 from controllers.lqr import DesignError, bryson_weights, lqr_design
 from controllers.schedule import (GainSchedule, base_controllability, design_schedule, design_schedule_grid,
@@ -105,7 +105,7 @@ def test_interpolated_gains_stabilise_midpoints_except_where_base_uncontrollable
     assert np.all(mc.node_growth < 0)
     # Every midpoint whose interpolating nodes agree on the sign of the base controllability is stable.
     assert not np.any(mc.unexplained)
-    assert np.all(mc.growth[~mc.crossed] < -0.1)
+    assert np.all(mc.growth[~mc.crossed] < -0.05)    # slowest -0.073 rad/s with the 2 m position excursion
     # Along the braking path at the nominal flywheel speed, 6 → 0 rad/s, the midpoints are stable.
     nom = v.flywheel.nominal_speed
     on_path = np.isclose(mc.flywheel_speed, nom) & (np.abs(mc.yaw_rate) <= 6)
@@ -179,7 +179,7 @@ def test_design_round_trip_and_inputs_hash(designs):
 def test_default_weights_are_bryson_on_vehicle_limits(designs):
     v, _, d = designs["reference"]
     lam = float(np.max(np.asarray(d.open_loop_poles).real))
-    np.testing.assert_allclose(d.state_max, [0.5, SWITCH_ANGLE, 0.25 * 0.08 * 60.0, lam * SWITCH_ANGLE, 1.0,
+    np.testing.assert_allclose(d.state_max, [POSITION_EXCURSION, SWITCH_ANGLE, 0.25 * 0.08 * 60.0, lam * SWITCH_ANGLE, 1.0,
                                              0.2 * v.flywheel.nominal_speed], rtol=1e-12)
     np.testing.assert_allclose(d.input_max, [1.2, 1.2, 0.2])
     np.testing.assert_allclose(np.diag(d.lqr.Q), 1 / d.state_max**2)
@@ -241,7 +241,7 @@ def test_saturated_lqr_holds_10deg_and_schedule_catches_handover_states(designs)
     assert nominal.saturated_fraction > 0
     for c in hc.cases[2:]:
         assert abs(c.final_yaw_rate) < 0.01          # yaw braked to zero
-        assert c.final_distance < 0.1                # O stays put (m)
+        assert c.final_distance < 0.2                # O stays near (m; 0.14 m with the 2 m position excursion)
 
 
 EXAMPLES = __import__("pathlib").Path(__file__).resolve().parent.parent / "examples" / "designs"

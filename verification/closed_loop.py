@@ -105,6 +105,8 @@ class PlantBlock:
         self.plant.reset(x0)
         self.diverged = np.zeros(self.plant.model.n, bool)
         self._frozen = self.plant.x.copy()
+        # rad/s or m/s: 10× the fastest motor's speed limit
+        self.diverged_speed = 10.0 * float(np.max(self.plant.model.speed_max))
         self.imu.reset(rngs)
         # the encoder sub-count phase comes from the same per-trial streams, after the IMU's draws
         self.encoders.reset(self.plant.x[:, [S.WL_ANG, S.WR_ANG]], rngs)
@@ -137,11 +139,14 @@ class PlantBlock:
 
 
     def _guard(self, x_prev) -> None:
-        """A trial whose integration blew up (non-finite state) is frozen at its last finite pose, at
-        rest, and flagged: the batch goes on, and the trial is reported as a failed simulation, never
-        as a silent result (verification/metrics.py, requirement ``simulation_valid``)."""
+        """A trial whose integration blew up is frozen at its last pose, at rest, and flagged: the batch
+        goes on, and the trial is reported as a failed simulation, never as a silent result
+        (verification/metrics.py, requirement ``simulation_valid``).  Blown up = a non-finite state,
+        or any speed beyond ``diverged_speed`` (10× the fastest motor's limit: no physical motion gets
+        there, and the slip model's blow-up passes through such values before it overflows)."""
         x = self.plant.x
         bad = ~np.all(np.isfinite(x), axis=1)
+        bad |= np.any(np.abs(x[:, S.V:]) > self.diverged_speed, axis=1)
         new = bad & ~self.diverged
         if new.any():
             frozen = x_prev[new].copy()
