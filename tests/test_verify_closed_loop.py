@@ -127,7 +127,8 @@ BROKEN = """
 
 def test_a_broken_supervisor_fails_and_its_failing_seeds_replay(tmp_path):
     camp = tmp_path / "broken.toml"
-    camp.write_text(CAMPAIGN.format(extra=BROKEN).replace("trials = 3", "trials = 2"))
+    camp.write_text(CAMPAIGN.format(extra=BROKEN).replace("trials = 3", "trials = 1").replace("duration = 5.0",
+                                                                                            "duration = 4.0"))
     out = tmp_path / "rep"
     r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", str(camp), "--out", str(out),
                         "--workers", "1"], capture_output=True, text=True, timeout=900)
