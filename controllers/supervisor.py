@@ -52,7 +52,7 @@ from typing import NamedTuple
 import numpy as np
 
 from plants.checks import InputError
-from .balance import BalanceOutput, SolverStatus
+from .balance import BalanceOutput
 from .handover import HandoverSet
 from .tiltup import TiltupLaw, TiltupParams, flywheel_servo
 

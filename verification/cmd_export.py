@@ -52,10 +52,10 @@ def controller_design_from_balance(vehicle, balance):
     gain schedule and the vehicle exactly as verification/system.controller_design builds them."""
     from controllers.handover import design_handover_set
     from controllers.tiltup import TiltupSettings, design_tiltup
-    from .system import ControllerDesign, _schedule_models
+    from .system import ControllerDesign, schedule_models
     v = load_vehicle(vehicle)
     u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
-    hs = design_handover_set(_schedule_models(v, balance), u_max=u_max, theta_max=math.radians(10.0))
+    hs = design_handover_set(schedule_models(v, balance), u_max=u_max, theta_max=math.radians(10.0))
     return ControllerDesign(v, balance, hs, design_tiltup(v, TiltupSettings()))
 
 

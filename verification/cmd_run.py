@@ -82,7 +82,7 @@ def plot_run(log, path, title=""):
 def _replay(args) -> int:
     """Replay trial ``args.trial`` of ``args.campaign`` (the command a failing trial's report prints)."""
     from .campaign import TrialSpec, load_campaign
-    from .metrics import handover_details, mode_timeline
+    from .metrics import mode_timeline
     from .requirements import margins, trial_passed
     from .trial import run_trials
     if args.trial is None or args.trial < 0:

@@ -20,7 +20,6 @@ Everything after the handover is None when there was none.
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

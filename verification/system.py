@@ -13,22 +13,22 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from controllers.balance import MpcBalance, ScheduledLqr
 from controllers.estimators import TiltFilter, design_estimator, Estimator
 from controllers.handover import HandoverSet, design_handover_set
-from controllers.supervisor import HandoverRule, Supervisor, SupervisorSettings
+from controllers.supervisor import Supervisor, SupervisorSettings
 from controllers.tiltup import TiltupParams, TiltupSettings, design_tiltup
 from plants.checks import InputError
-from plants.multibody import PlantModel, PlantSettings
+from plants.multibody import PlantModel
 from plants.sensors import ImuParams
 from plants.vehicle import Vehicle, load_vehicle
 from .closed_loop import ClosedLoop, LoopSettings, PlantBlock
 
-__all__ = ["ControllerKind", "ControllerDesign", "controller_design", "build_system"]
+__all__ = ["ControllerKind", "ControllerDesign", "controller_design", "schedule_models", "build_system", "run_single"]
 
 
 class ControllerKind(enum.Enum):
@@ -45,7 +45,7 @@ class ControllerDesign:
     tiltup: TiltupParams
 
 
-def _schedule_models(vehicle, balance):
+def schedule_models(vehicle, balance):
     """(Ω, A, B, K, S, u_eq) at the schedule's yaw-rate nodes, flywheel at the nominal speed."""
     from plants.linearise import linearise, operating_point
     sch = balance.schedule
@@ -64,7 +64,7 @@ def _design_cached(v: Vehicle, tiltup: TiltupSettings, theta_max: float):
     from controllers.design import design_balance
     balance = design_balance(v)
     u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
-    hs = design_handover_set(_schedule_models(v, balance), u_max=u_max, theta_max=theta_max)
+    hs = design_handover_set(schedule_models(v, balance), u_max=u_max, theta_max=theta_max)
     return ControllerDesign(v, balance, hs, design_tiltup(v, tiltup))
 
 
