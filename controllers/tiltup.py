@@ -204,7 +204,8 @@ def yaw_rate_command(theta, theta_dot, pitch_integral, flywheel_speed, p: Tiltup
     safe_cc = np.where(small, 1.0, cc)
     # Smaller root (H − √disc)/(2 c cosθ), written as 2M/(H + √disc) to stay finite as c cosθ → 0;
     # with no real root the lift is at its maximum, Ω = H/(2 c cosθ).
-    root = 2 * M / (H + np.sqrt(np.maximum(disc, 0.0)))
+    with np.errstate(divide="ignore", invalid="ignore"):    # H = 0 before spin-up: unused there (np.where)
+        root = 2 * M / (H + np.sqrt(np.maximum(disc, 0.0)))
     om = np.where(disc >= 0, root, H / (2 * safe_cc))
     return np.where(small, M / np.maximum(H, 1e-12), om)
 
