@@ -84,8 +84,6 @@ from __future__ import annotations
 import enum
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -96,6 +94,7 @@ from scipy.optimize import brentq
 
 from plants import state as S
 from plants.checks import InputError
+from plants.files import atomic_write
 from plants.generated import dynamics as dyn
 from plants.multibody import ContactSettings, Plant, PlantModel, PlantSettings, hull_corners, plant_parameters, \
     rest_angle
@@ -602,15 +601,7 @@ def _atomic(path, write) -> Path:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise TrajectoryError(f"{path}: the folder does not exist")
-    fd, tmp = tempfile.mkstemp(dir=parent, suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(path, write)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +20,7 @@ import numpy as np
 from plants import state as S
 from plants.checks import InputError
 from plants.reduced import analyse
+from plants.files import atomic_write
 
 
 def add_parser(sub):
@@ -40,18 +39,6 @@ def add_parser(sub):
                    help="the replay may end this far above the final pitch bound, deg (default 0.5)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=run)
-
-
-def _atomic(path, write):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def plot_trajectory(traj, replay, path):
@@ -135,7 +122,7 @@ def run(args) -> int:
         if not args.json:
             print(f"wrote {args.out}")
     if args.plot:
-        _atomic(args.plot, lambda p: plot_trajectory(traj, replay, p))
+        atomic_write(args.plot, lambda p: plot_trajectory(traj, replay, p))
         if not args.json:
             print(f"wrote {args.plot}")
     return 0 if replay_ok else 1

@@ -7,15 +7,13 @@ vehicle that cannot lift off at all, the reduced model's verdict says why), 2 on
 from __future__ import annotations
 
 import math
-import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
 from controllers.supervisor import HandoverRule, Mode, SupervisorSettings
 from plants import state as S
 from plants.checks import InputError
+from plants.files import atomic_write
 from plants.reduced import analyse
 from .closed_loop import LoopSettings
 from .system import ControllerKind, run_single
@@ -117,15 +115,7 @@ def _replay(args) -> int:
 
 
 def _write_plot(log, where, title):
-    path = Path(where)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".png")
-    os.close(fd)
-    try:
-        plot_run(log, tmp, title=title)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    path = atomic_write(where, lambda tmp: plot_run(log, tmp, title=title))
     print(f"plot written to {path}")
 
 

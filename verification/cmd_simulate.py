@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from plants.scenario import load_scenario, simulate
+from plants.files import atomic_write
 
 
 def add_parser(sub):
@@ -17,18 +16,6 @@ def add_parser(sub):
     p.add_argument("--out", help="write the trajectory CSV here")
     p.add_argument("--plot", help="write a PNG plot of θ, Ω and the wheel speeds here")
     p.set_defaults(func=run)
-
-
-def _atomic(path, write):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def plot_trajectory(traj, path, title=""):
@@ -75,9 +62,9 @@ def run(args) -> int:
     print(f"first |theta| <= 10 deg: {first}")
     print(f"peak |yaw rate| {np.max(np.abs(c['yaw_rate'])):.3f} rad/s, slipping {100 * np.mean(c['slipping']):.1f} % of samples")
     if args.out:
-        _atomic(args.out, traj.write_csv)
+        atomic_write(args.out, traj.write_csv)
         print(f"wrote {args.out}")
     if args.plot:
-        _atomic(args.plot, lambda p: plot_trajectory(traj, p, f"{sc.vehicle.name}: {Path(args.scenario).name}"))
+        atomic_write(args.plot, lambda p: plot_trajectory(traj, p, f"{sc.vehicle.name}: {Path(args.scenario).name}"))
         print(f"wrote {args.plot}")
     return 0
