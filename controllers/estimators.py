@@ -134,8 +134,8 @@ class FrontEndDesign:
     accel_coeff: float                 #: 1, low-pass coefficient c_v on the differenced forward speed
     alpha_cutoff: float                #: Hz, the cut-off c_α was derived from
     accel_cutoff: float                #: Hz, the cut-off c_v was derived from
-    still_rate: float = 0.1            #: rad/s, bound on |ω| for "quiet" (above the turn-on bias)
-    still_accel: float = 0.3           #: m/s², bound on | |f_c| − g | for "quiet"
+    still_rate: float = 0.1            #: rad/s, bound on the sample's |ω| for "quiet" (bias allowance + noise band)
+    still_accel: float = 0.3           #: m/s², bound on the sample's | |f_c| − g | for "quiet" (bias allowance + noise band)
     still_rate_dev: float = 0.025      #: rad/s, bound on |ω − ω̄| (ω̄: running mean) for "quiet"
     still_accel_dev: float = 0.3       #: m/s², bound on |f − f̄| for "quiet"
     still_mean_coeff: float = 0.0063   #: 1, c_s: floor of the running means' coefficient max(c_s, 1/(n + 1))
@@ -171,8 +171,13 @@ def design_front_end(vehicle, *, compensate: bool = True, encoder_accel: bool = 
     """Front end for ``vehicle``: thresholds in m/s², rates in rad/s, cut-offs in Hz, times in s.
 
     Rest detector ("still": the accelerometer sees gravity alone).  A sample is quiet when
-    |ω| < ``still_rate`` (a level bound, above the unestimated x/z turn-on bias, |b| ≈ 4 σ_on
-    = 0.035 rad/s at 99.9 %), | |f_c| − g | < ``still_accel``, and the deviations of ω and f
+    |ω| < ``still_rate`` + δω (a level bound: an allowance above the unestimated x/z turn-on bias,
+    |b| ≈ 4 σ_on = 0.035 rad/s at 99.9 %, plus the noise band δω of one sample), | |f_c| − g | <
+    ``still_accel`` + δf (the allowance covers the accelerometer's turn-on bias along gravity; the
+    noise band δf is added because a bound on the raw sample without it is crossed by the noise
+    alone: with 0.14 m/s² of bias and the 0.047 m/s² per-sample noise, |f| − g reached −0.34 m/s²
+    and a 0.3 m/s² bound kept two of 300 default-campaign trials from ever counting as still, so
+    they never began the tilt-up), and the deviations of ω and f
     from their slow means (time constant ``still_mean_time``) stay below ``still_dev_sigmas``
     times the per-axis noise of one control sample (σ = N √f_s / √k; 6σ on the 3-axis norm is
     beyond its 99.99 % quantile, 4.6σ): the deviations see an oscillation whatever the biases.
@@ -192,10 +197,13 @@ def design_front_end(vehicle, *, compensate: bool = True, encoder_accel: bool = 
     k = imu_per_control(v)
     sig = _positive("still_dev_sigmas", still_dev_sigmas)
     steps = int(round(_positive("still_time", still_time) / dt))
+    # δω, δf = still_dev_sigmas × per-axis noise of one control sample
+    rate_dev = sig * ip.scalar("gyro_noise_density") * math.sqrt(ip.rate / k)
+    accel_dev = sig * ip.scalar("accel_noise_density") * math.sqrt(ip.rate / k)
     return FrontEndDesign(
-        still_rate=_positive("still_rate", still_rate), still_accel=_positive("still_accel", still_accel),
-        still_rate_dev=sig * ip.scalar("gyro_noise_density") * math.sqrt(ip.rate / k),
-        still_accel_dev=sig * ip.scalar("accel_noise_density") * math.sqrt(ip.rate / k),
+        still_rate=_positive("still_rate", still_rate) + rate_dev,
+        still_accel=_positive("still_accel", still_accel) + accel_dev,
+        still_rate_dev=rate_dev, still_accel_dev=accel_dev,
         still_mean_coeff=1.0 - math.exp(-dt / _positive("still_mean_time", still_mean_time)),
         still_steps=max(1, steps),
         dt=dt, gravity=v.gravity, lever_arm=tuple(v.imu.position), wheel_radius=v.wheels.radius,

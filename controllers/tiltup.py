@@ -13,8 +13,15 @@ a pendulum, it arrives slowly instead of swinging through the upright at several
 
     e = θ − θ_t,   θ̇_ref = −θ̇_max tanh(ω_n e / θ̇_max),   a = −k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref) dt
 
-with k_v = 3ω_n, k_i = ω_n², so that near the target (θ̇_ref = −ω_n e) the loop is
-s³ + 3ω_n s² + 4ω_n² s + ω_n³ (poles −0.32ω_n and −1.34ω_n ± 1.16jω_n).  The rise rate is capped because a rising flywheel takes yaw momentum,
+with k_v = 3ω_n, so that near the target (θ̇_ref = −ω_n e) the loop is
+s³ + k_v s² + (k_v ω_n + k_i) s + k_i ω_n (with ω_n = 2 rad/s and k_i = 12 s⁻²: poles −1.36 and
+−2.32 ± 3.51j rad/s).  k_i is set by the hull, not by the approach: a body resting on its hull does
+not move until H Ω exceeds its m g h, so the only thing that finds an m g h above the design value is the
+integral, which ramps while the body is held (rate error θ̇_max) at J k_i θ̇_max of lift moment per second.
+With k_i = ω_n² = 4 s⁻² that was 5 % of m g h per second and the integral's bound made up 9.6 % of m g h;
+every trial of the 300-trial default campaign with a body more than 9.6 % heavier (m g h; up to +14 %
+there) sat on its hull until the tilt-up timed out or handed over late.  Now the bound is a
+fraction f_mgh of m g h (∫ ≤ f_mgh m g h / (J k_i)) and the ramp is 15.6 % of m g h per second.  The rise rate is capped because a rising flywheel takes yaw momentum,
 d/dt(H cosθ) = −H sinθ θ̇, which the wheels must supply: θ̇_max = f · M_z,max / H with
 M_z,max = 2 τ_grip d / r the largest yaw moment the wheels can put on the floor and f a budget fraction
 (the rest is left for the yaw servo).  The integral of the rate error removes the droop left by a
@@ -79,10 +86,11 @@ def _finite_positive(name, value, *, allow_zero=False):
 class TiltupSettings:
     """Tuning of the tilt-up law (SI units)."""
     target_angle: float = math.radians(5.0)     #: rad, θ_t the approach aims at (inside the handover set)
-    natural_frequency: float = 2.0              #: rad/s, ω_n of the shaped pitch approach (triple pole)
+    natural_frequency: float = 2.0              #: rad/s, ω_n of the shaped pitch approach (θ̇_ref slope; k_v = 3ω_n)
+    pitch_integral_gain: float = 12.0           #: 1/s², k_i of the pitch-rate integral (module docstring)
     rise_budget: float = 0.5                    #: f: fraction of the wheels' yaw moment the rise may take
     grip_fraction: float = 0.6                  #: f_μ: share of the nominal friction the wheel torques may use
-    pitch_integral_limit: float = 1.5           #: rad, anti-windup bound of ∫(θ̇ − θ̇_ref) dt
+    mgh_uncertainty: float = 0.35               #: f_mgh: share of m g h the pitch integral may make up (its bound)
     yaw_slew: float = 20.0                      #: rad/s², α: slew limit of the yaw-rate command
     sin_floor_angle: float = math.radians(3.0)  #: rad, |sinθ| floor where the gyroscopic lift vanishes
     yaw_bandwidth: float = 20.0                 #: rad/s, k_Ω of the yaw-rate servo
@@ -92,7 +100,8 @@ class TiltupSettings:
     flywheel_gain: float = 0.05                 #: N m per rad/s, flywheel speed servo
 
     def __post_init__(self):
-        for name in ("target_angle", "natural_frequency", "rise_budget", "grip_fraction", "pitch_integral_limit", "yaw_slew",
+        for name in ("target_angle", "natural_frequency", "pitch_integral_gain", "rise_budget", "grip_fraction",
+                     "mgh_uncertainty", "yaw_slew",
                      "sin_floor_angle", "yaw_bandwidth",
                      "yaw_integral_limit", "flywheel_gain"):
             _finite_positive(name, getattr(self, name))
@@ -115,9 +124,9 @@ class TiltupParams:
     r_over_2d: float            #: 1, wheel radius / track width (τ_d = r M_z / 2d)
     k_e: float                  #: 1/s, ω_n (θ̇_ref slope)
     kd: float                   #: 1/s, k_v = 3ω_n
-    ki: float                   #: 1/s², ω_n²
+    ki: float                   #: 1/s², k_i of the pitch-rate integral
     rise_rate_max: float        #: rad/s, θ̇_max
-    pitch_integral_limit: float  #: rad
+    pitch_integral_limit: float  #: rad, f_mgh m g h / (J k_i)
     yaw_slew: float             #: rad/s²
     target_angle: float         #: rad
     sin_floor: float            #: 1
@@ -151,7 +160,9 @@ def design_tiltup(vehicle, settings: TiltupSettings = TiltupSettings()) -> Tiltu
     rise = settings.rise_budget * mz_max / (ci.I1p * v.flywheel.nominal_speed)
     return TiltupParams(J=ci.J, mgh=ci.mh * ci.g, c=ci.dI + ci.r * ci.mh, I_fly=ci.I1p,
                         J_yaw_lying=ci.J_yaw_lying, J_yaw_upright=J_up, r_over_2d=ci.r / (2 * ci.d),
-                        k_e=w, kd=3 * w, ki=w ** 2, rise_rate_max=rise, pitch_integral_limit=settings.pitch_integral_limit,
+                        k_e=w, kd=3 * w, ki=settings.pitch_integral_gain, rise_rate_max=rise,
+                        # ∫ ≤ f_mgh m g h / (J k_i): the integral's lift moment J k_i ∫ stays within f_mgh m g h
+                        pitch_integral_limit=settings.mgh_uncertainty * ci.mh * ci.g / (ci.J * settings.pitch_integral_gain),
                         yaw_slew=settings.yaw_slew, target_angle=settings.target_angle,
                         sin_floor=math.sin(settings.sin_floor_angle),
                         yaw_rate_max=settings.yaw_rate_margin * hi, k_yaw=settings.yaw_bandwidth,

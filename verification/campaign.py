@@ -665,8 +665,32 @@ def _jsonable(campaign: Campaign) -> dict:
     }
 
 
+# The modules a trial's result depends on (besides the campaign and the vehicle): the plants and
+# controllers packages whole, and verification's trial path.
+_TRIAL_CODE = ("plants", "controllers", "verification/campaign.py", "verification/closed_loop.py",
+               "verification/system.py", "verification/trial.py", "verification/metrics.py",
+               "verification/requirements.py")
+
+
+def code_version() -> str:
+    """sha256 of the source of every module a trial's result depends on (``_TRIAL_CODE``).
+
+    Part of the fingerprint, so a store written by another version of the plant or the controllers
+    is not resumed into a report of this one (a stale store then fails loudly instead of mixing).
+    """
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for entry in _TRIAL_CODE:
+        path = root / entry
+        files = sorted(path.rglob("*.py")) if path.is_dir() else [path]
+        for f in files:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def fingerprint(campaign: Campaign, trial_fn_name: str = "") -> str:
-    """sha256 of everything that determines a trial's stored result.
+    """sha256 of everything that determines a trial's stored result, including :func:`code_version`.
 
     Excludes the name, the trial count (a campaign may be extended with more
     trials), the falsifier settings and the statistical target/confidence.
@@ -682,6 +706,7 @@ def fingerprint(campaign: Campaign, trial_fn_name: str = "") -> str:
         vehicle = campaign.vehicle
     d["vehicle"] = vehicle
     d["trial_fn"] = trial_fn_name or campaign.trial_fn
+    d["code"] = code_version()
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 

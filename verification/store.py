@@ -126,8 +126,8 @@ class TrialStore:
             elif have != fingerprint:
                 self.close()
                 raise StoreError(
-                    f"{self.path}: holds trials of a different campaign (fingerprint {have[:12]}…, this campaign "
-                    f"{fingerprint[:12]}…): use another --out/--db, or delete the store to start again")
+                    f"{self.path}: holds trials of a different campaign or code version (fingerprint {have[:12]}…, "
+                    f"this one {fingerprint[:12]}…): use another --out/--db, or delete the store to start again")
 
     # meta ---------------------------------------------------------------------------------
     def meta(self, key: str) -> str | None:
