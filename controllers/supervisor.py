@@ -123,10 +123,11 @@ class SupervisorOutput(NamedTuple):
 class Supervisor:
     """The hybrid supervisor as a runtime block: ``reset(n)``, ``step(estimate, flywheel_speed)``."""
 
-    def __init__(self, settings: SupervisorSettings, tiltup: TiltupParams, balance, handover: HandoverSet):
+    def __init__(self, settings: SupervisorSettings, tiltup: TiltupParams, balance, handover: HandoverSet,
+                 feedforward=None):
         self.settings = settings
         self.p = tiltup
-        self.law = TiltupLaw(tiltup)
+        self.law = TiltupLaw(tiltup, feedforward)     # feedforward: controllers.tiltup.TiltupFeedforward or None
         self.balance = balance
         self.handover = handover
         self.dt = tiltup.dt
@@ -180,12 +181,13 @@ class Supervisor:
         new[(mode == Mode.FALLEN) & dwell & (self.t_rest >= st.rest_dwell_s)] = Mode.LYING
         changed = new != mode
         self.t_mode = np.where(changed, 0.0, self.t_mode + dt)
-        # entering TILT_UP: fresh yaw integral; entering BALANCE: position reset, references held
+        # entering TILT_UP: fresh yaw integral, law clock τ = 0; entering BALANCE: position reset, references held
         if np.any(changed & (new == Mode.TILT_UP)):
             fresh = changed & (new == Mode.TILT_UP)
             self.law.state = self.law.state._replace(yaw_integral=np.where(fresh, 0.0, self.law.state.yaw_integral),
                                                      pitch_integral=np.where(fresh, 0.0, self.law.state.pitch_integral),
-                                                     yaw_rate_ref=np.where(fresh, est.yaw_rate, self.law.state.yaw_rate_ref))
+                                                     yaw_rate_ref=np.where(fresh, est.yaw_rate, self.law.state.yaw_rate_ref),
+                                                     clock=np.where(fresh, 0.0, self.law.state.clock))
         if np.any(handover):
             self.s_hat = np.where(handover, 0.0, self.s_hat)
             xb[:, 0] = self.s_hat

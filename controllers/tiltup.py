@@ -55,6 +55,43 @@ to the motor torque limits; the unclipped command is returned as well.
 
 The pure step is :func:`tiltup_step` (state = the yaw-error integral); :class:`TiltupLaw` is the
 stateful wrapper with the common ``reset``/``step`` protocol.
+
+Feed-forward (optional, Python only).  A solved trajectory of controllers/trajectory.py
+(``optimise_tiltup``), sampled at the control period by :func:`feedforward_from_trajectory` into a
+:class:`TiltupFeedforward` (θ_r, θ̇_r, θ̈_r, Ω_r, v_r, ω_f,r, u_r on τ_k = kΔt), is followed while
+τ = time since TILT_UP began (``TiltupState.clock``; the supervisor zeroes it on entering TILT_UP)
+is within its duration T_ff, and the body lies on the reference's side.  The optimiser drives the
+pitch with the common-mode wheel torque as much as with the yaw (in the time optimum of the
+reference vehicle θ̈_r and the pitch model above differ by up to ≈ 40 rad/s² during the rise, and
+the final 25 ms brake θ̇ from −2 to 0 rad/s with the wheels alone), so the torques themselves are fed
+forward and the law closes its loops on the deviations from the reference:
+
+    θ̇_ref = θ̇_r − θ̇_max tanh(ω_n (θ − θ_r)/θ̇_max),   a = θ̈_r − k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref) dt
+    ρ = θ̈_r − f(θ_r, Ω_r, ω_f,r),   f(θ, Ω, ω_f) = sinθ (m g h − H Ω + c Ω² cosθ) / J
+    Ω* solves f(θ, Ω*, ω_f) = a − ρ   (the smaller root, as above; on the reference Ω* = Ω_r)
+
+ρ is what the torque feed-forward and the hull add to the pitch model, so the pitch model only maps
+the tracking correction a − θ̈_r to a yaw-rate correction.  Ω* is clamped to [−Ω_max, Ω_max] (the
+optimum brakes its rise with a negative yaw) and the slew limit acts on the deviation Ω_c − Ω_r.  Then
+
+    M_z = J_z (k_Ω e + k_i ∫e) + g(x) − g(x_r),   g = −H sinθ θ̇ + J_z'(θ) θ̇ Ω,   e = Ω_c − Ω
+    τ_d = τ_d,r + r M_z / (2d),   τ_c = τ_c,r − k_drift (v − v_r) + k_θ (θ − θ_r) + k_v (v − v_r) + k_θ̇ (θ̇ − θ̇_r)
+    τ_f = τ_f,r + k_f (ω_f,r − ω_f)
+
+with τ_c,r = (τ_L,r + τ_R,r)/2, τ_d,r = (τ_R,r − τ_L,r)/2.  The common-mode tracking gain
+(k_θ, k_v, k_θ̇) is the field's answer near the upright, where the yaw has lost its lift authority
+(sinθ → 0) and the wheels have ≈ 200 rad/s² per N m: verification.system.trajectory_feedforward takes
+the balance LQR's common-mode row at Ω = 0 (reference: 5.9 N m/rad, 1.07 N m s/m, 0.56 N m s/rad).
+Without it the time optimum of the reference vehicle, tracked through Ω alone, fell through the
+upright in the last 50 ms.  After the reference (τ > T_ff), and for a body on the other side, the law
+is the shaped approach to θ_t above (the same equations, evaluated in another order, so equal to
+rounding, not bit for bit).  Without a feed-forward (``ff=None``) :func:`tiltup_step` runs the
+default law's code unchanged, bit for bit, and that is the law the C firmware step
+(controllers/c/) mirrors: the feed-forward is not exported (the export builds from a
+verification.system.ControllerDesign, which holds no feed-forward) and must not be taken for a
+firmware feature.  A trajectory ending outside the verified handover set (the optimiser's default
+final set, θ ≤ 10° with |θ̇| ≤ 0.5 rad/s and |v| ≤ 0.5 m/s, gives V ≈ 8 ρ at its corner) leaves the
+catch to the shaped approach; optimise to θ ≤ θ_t with small θ̇ and v instead (README).
 """
 from __future__ import annotations
 
@@ -64,12 +101,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from plants import state as S
 from plants.checks import InputError
 from plants.reduced import composite_inertias, yaw_rate_window
 from plants.vehicle import load_vehicle
 
 __all__ = ["TiltupSettings", "TiltupParams", "design_tiltup", "TiltupState", "tiltup_step", "TiltupLaw",
-           "flywheel_servo"]
+           "flywheel_servo", "TiltupFeedforward", "feedforward_from_trajectory", "check_feedforward",
+           "lift_yaw_rate", "pitch_model", "FEEDFORWARD_FLYWHEEL_TOLERANCE"]
 
 
 class TiltupError(InputError):
@@ -182,6 +221,9 @@ class TiltupState(NamedTuple):
     yaw_integral: np.ndarray    #: (n,) rad, ∫(Ω_c − Ω) dt
     pitch_integral: np.ndarray  #: (n,) rad, ∫(θ̇ − θ̇_ref) dt
     yaw_rate_ref: np.ndarray    #: (n,) rad/s, the slew-limited Ω_c of the previous step
+    #: (n,) s, τ: time since TILT_UP began (the supervisor zeroes it on entry; the step adds Δt).
+    #: Only the feed-forward reads it; None (a state built without it) is allowed without a feed-forward.
+    clock: np.ndarray | None = None
 
 
 class TiltupOutput(NamedTuple):
@@ -202,10 +244,15 @@ def rate_reference(theta, p: TiltupParams) -> np.ndarray:
 
 def yaw_rate_command(theta, theta_dot, pitch_integral, flywheel_speed, p: TiltupParams) -> np.ndarray:
     """Ω_c (n,) that gives the shaped pitch acceleration (module docstring), unclamped."""
-    H = p.I_fly * flywheel_speed
-    side = np.where(theta >= 0, 1.0, -1.0)
     # a = −k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref)
     a = -p.kd * (theta_dot - rate_reference(theta, p)) - p.ki * pitch_integral
+    return lift_yaw_rate(theta, a, flywheel_speed, p)
+
+
+def lift_yaw_rate(theta, a, flywheel_speed, p: TiltupParams) -> np.ndarray:
+    """Ω (n,) on the lifting branch with sinθ (m g h − H Ω + c Ω² cosθ) = J a (|sinθ| floored), unclamped."""
+    H = p.I_fly * flywheel_speed
+    side = np.where(theta >= 0, 1.0, -1.0)
     sn = side * np.maximum(np.abs(np.sin(theta)), p.sin_floor)
     # c cosθ Ω² − H Ω + M = 0,  M = m g h − J a / sinθ
     M = p.mgh - p.J * a / sn
@@ -221,8 +268,15 @@ def yaw_rate_command(theta, theta_dot, pitch_integral, flywheel_speed, p: Tiltup
     return np.where(small, M / np.maximum(H, 1e-12), om)
 
 
-def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed, p: TiltupParams):
-    """Pure step of the law: ``(state, TiltupOutput)`` from the estimated state (each (n,), SI)."""
+def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed, p: TiltupParams,
+                ff: "TiltupFeedforward | None" = None):
+    """Pure step of the law: ``(state, TiltupOutput)`` from the estimated state (each (n,), SI).
+
+    ``ff``: an optional :class:`TiltupFeedforward` that the law follows while τ = ``state.clock`` is
+    inside it (module docstring, "Feed-forward"); None is the default law, unchanged.
+    """
+    if ff is not None:
+        return _tiltup_step_ff(state, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed, p, ff)
     om_raw = yaw_rate_command(theta, theta_dot, state.pitch_integral, flywheel_speed, p)
     om_sat = np.clip(om_raw, 0.0, p.yaw_rate_max)
     # Ω_c = Ω_c,prev + clip(Ω* − Ω_c,prev, ±α Δt)
@@ -247,22 +301,218 @@ def tiltup_step(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, f
     tf = p.flywheel_gain * (p.flywheel_speed - flywheel_speed)
     raw = np.stack([tc - td, tc + td, tf], axis=1)
     cmd = np.clip(raw, -p.torque_limit, p.torque_limit)
-    return TiltupState(integ, pint, om_c), TiltupOutput(cmd, raw, om_c)
+    clock = None if state.clock is None else state.clock + p.dt
+    return TiltupState(integ, pint, om_c, clock), TiltupOutput(cmd, raw, om_c)
 
 
 class TiltupLaw:
-    """Stateful wrapper of :func:`tiltup_step` with ``reset(n)`` / ``step(...)``."""
+    """Stateful wrapper of :func:`tiltup_step` with ``reset(n)`` / ``step(...)``.
 
-    def __init__(self, params: TiltupParams):
+    ``feedforward``: an optional :class:`TiltupFeedforward` (checked against ``params`` by
+    :func:`check_feedforward`); None is the default law.
+    """
+
+    def __init__(self, params: TiltupParams, feedforward: "TiltupFeedforward | None" = None):
+        if feedforward is not None:
+            check_feedforward(feedforward, params)
         self.params = params
+        self.feedforward = feedforward
         self.state: TiltupState | None = None
 
     def reset(self, n: int) -> None:
-        self.state = TiltupState(np.zeros(n), np.zeros(n), np.zeros(n))
+        self.state = TiltupState(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n))
 
     def step(self, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed) -> TiltupOutput:
         if self.state is None:
             raise InputError("TiltupLaw.step: call reset(n) first")
         self.state, out = tiltup_step(self.state, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed,
-                                      self.params)
+                                      self.params, self.feedforward)
         return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Feed-forward of an optimised trajectory (Python only: not in the C export)
+# ---------------------------------------------------------------------------------------------
+
+#: the trajectory's flywheel speed at its start may differ from the law's nominal by this fraction
+FEEDFORWARD_FLYWHEEL_TOLERANCE = 0.05
+
+_FF_ARRAYS = ("theta", "theta_dot", "theta_ddot", "yaw_rate", "forward_speed", "flywheel_speed", "torque")
+
+
+def _finite_number(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+@dataclass(frozen=True, eq=False)
+class TiltupFeedforward:
+    """An optimised tilt-up sampled on the law's grid τ_k = k Δt, k = 0 … K−1 (τ from TILT_UP's start).
+
+    Built by :func:`feedforward_from_trajectory`; the arrays are read-only copies.  The state
+    quantities are the trajectory's nodes linearly interpolated, θ̈_r the slope of that θ̇_r on the
+    interval that holds τ_k, the torques held on their interval (zero-order hold), all as
+    ``TiltupTrajectory.reference`` gives them.
+    """
+    vehicle: str                 #: the vehicle the trajectory was optimised for (its name)
+    objective: str               #: the trajectory's objective ("time" or "energy")
+    dt: float                    #: s, Δt of the grid (the law's control period)
+    theta: np.ndarray            #: (K,) rad, θ_r
+    theta_dot: np.ndarray        #: (K,) rad/s, θ̇_r
+    theta_ddot: np.ndarray       #: (K,) rad/s², θ̈_r
+    yaw_rate: np.ndarray         #: (K,) rad/s, Ω_r
+    forward_speed: np.ndarray    #: (K,) m/s, v_r
+    flywheel_speed: np.ndarray   #: (K,) rad/s, ω_f,r
+    torque: np.ndarray           #: (K, 3) N m, u_r = (τ_L, τ_R, τ_f)
+    #: (3,) common-mode tracking gain (k_θ N m/rad, k_v N m s/m, k_θ̇ N m s/rad) on (θ − θ_r, v − v_r, θ̇ − θ̇_r)
+    gain: np.ndarray = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if not isinstance(self.vehicle, str) or not isinstance(self.objective, str):
+            raise TiltupError(f"TiltupFeedforward.vehicle, objective = {self.vehicle!r}, {self.objective!r}: "
+                              "must be strings")
+        if not (_finite_number(self.dt) and self.dt > 0):
+            raise TiltupError(f"TiltupFeedforward.dt = {self.dt!r}: must be a finite number > 0 s")
+        K = None
+        for name in _FF_ARRAYS + ("gain",):
+            try:
+                a = np.array(getattr(self, name), dtype=float)      # a copy: the caller's array stays theirs
+            except (TypeError, ValueError):
+                raise TiltupError(f"TiltupFeedforward.{name}: must be an array of numbers") from None
+            if name == "theta" and a.ndim == 1:
+                K = a.shape[0]
+            want = (3,) if name == "gain" else (K, 3) if name == "torque" else (K,)
+            if K is None or K < 2 or a.shape != want:
+                raise TiltupError(f"TiltupFeedforward.{name}: shape {a.shape}: must be "
+                                  f"{want if K is not None and K >= 2 else '(K,), K >= 2'}")
+            if not np.all(np.isfinite(a)):
+                raise TiltupError(f"TiltupFeedforward.{name}: contains NaN or inf")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        if not (np.all(self.theta > 0) or np.all(self.theta < 0)):
+            raise TiltupError("TiltupFeedforward.theta: must stay on one side of the upright (one sign, never 0)")
+
+    @property
+    def samples(self) -> int:
+        """K, the number of grid points."""
+        return int(self.theta.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """s, T_ff = (K − 1) Δt, τ of the last grid point."""
+        return (self.samples - 1) * self.dt
+
+
+def feedforward_from_trajectory(traj, dt: float, *, gain=(0.0, 0.0, 0.0),
+                                vehicle: str | None = None) -> TiltupFeedforward:
+    """Sample a solved ``controllers.trajectory.TiltupTrajectory`` on τ_k = k Δt, 0 ≤ τ_k ≤ T.
+
+    ``gain``: the common-mode tracking gain (k_θ, k_v, k_θ̇) (module docstring, "Feed-forward";
+    verification.system.trajectory_feedforward takes it from the balance LQR).  Refuses
+    (TiltupError) a trajectory that did not solve and, when ``vehicle`` (a name) is given, one
+    optimised for another vehicle.  The flywheel-speed check needs the law's constants:
+    :func:`check_feedforward` (TiltupLaw does it).
+    """
+    if not getattr(traj, "success", False):
+        raise TiltupError(f"trajectory of {getattr(traj, 'vehicle', '?')}: status {getattr(traj, 'status', '?')}: "
+                          "not solved, no feed-forward")
+    if not (_finite_number(dt) and dt > 0):
+        raise TiltupError(f"feedforward_from_trajectory: dt = {dt!r}: must be a finite number > 0 s")
+    if vehicle is not None and traj.vehicle != vehicle:
+        raise TiltupError(f"trajectory: vehicle = {traj.vehicle!r}: optimised for another vehicle than {vehicle!r}")
+    T = float(traj.t[-1])
+    K = int(math.floor(T / dt + 1e-9)) + 1
+    if K < 2:
+        raise TiltupError(f"trajectory: duration {T!r} s: shorter than one control period {dt!r} s")
+    tau = np.arange(K) * dt
+    x, u = traj.reference(tau)
+    # θ̈_r: slope of the linearly interpolated θ̇_r on the interval [t_j, t_{j+1}) that holds τ_k
+    t, thd = np.asarray(traj.t, float), np.asarray(traj.x, float)[:, S.THETA_DOT]
+    j = np.clip(np.searchsorted(t, tau, side="right") - 1, 0, len(t) - 2)
+    thdd = (thd[j + 1] - thd[j]) / (t[j + 1] - t[j])
+    return TiltupFeedforward(vehicle=traj.vehicle, objective=str(traj.objective), dt=float(dt),
+                             theta=x[:, S.THETA], theta_dot=x[:, S.THETA_DOT], theta_ddot=thdd,
+                             yaw_rate=x[:, S.YAW_RATE], forward_speed=x[:, S.V],
+                             flywheel_speed=x[:, S.FW_SPEED], torque=u, gain=gain)
+
+
+def check_feedforward(ff: TiltupFeedforward, p: TiltupParams, vehicle: str | None = None) -> None:
+    """Refuse (TiltupError) a feed-forward that does not fit the law ``p`` (and the vehicle name, if given)."""
+    if not isinstance(ff, TiltupFeedforward):
+        raise TiltupError(f"feedforward: expected a TiltupFeedforward, got {type(ff).__name__}")
+    if vehicle is not None and ff.vehicle != vehicle:
+        raise TiltupError(f"feedforward: vehicle = {ff.vehicle!r}: optimised for another vehicle than {vehicle!r}")
+    if ff.dt != p.dt:
+        raise TiltupError(f"feedforward: dt = {ff.dt!r} s: the law's control period is {p.dt!r} s")
+    wf0 = float(ff.flywheel_speed[0])
+    if abs(wf0 - p.flywheel_speed) > FEEDFORWARD_FLYWHEEL_TOLERANCE * p.flywheel_speed:
+        raise TiltupError(f"feedforward: flywheel speed at the start = {wf0:.6g} rad/s: differs from the law's "
+                          f"nominal {p.flywheel_speed:.6g} rad/s by more than "
+                          f"{100 * FEEDFORWARD_FLYWHEEL_TOLERANCE:g} %")
+
+
+def pitch_model(theta, yaw_rate, flywheel_speed, p: TiltupParams) -> np.ndarray:
+    """θ̈ (rad/s²) of the law's pitch model, J θ̈ = sinθ (m g h − H Ω + c Ω² cosθ), H = I'₁ ω_f."""
+    return np.sin(theta) * (p.mgh - p.I_fly * flywheel_speed * yaw_rate + p.c * yaw_rate ** 2 * np.cos(theta)) / p.J
+
+
+def _gyro_moment(theta, theta_dot, yaw_rate, flywheel_speed, p: TiltupParams) -> np.ndarray:
+    """g(x) = −H sinθ θ̇ + J_z'(θ) θ̇ Ω (N m): the yaw moment that the pitching body and flywheel take."""
+    s, c = np.sin(theta), np.cos(theta)
+    return (-p.I_fly * flywheel_speed * s * theta_dot
+            + 2 * s * c * (p.J_yaw_lying - p.J_yaw_upright) * theta_dot * yaw_rate)
+
+
+def _tiltup_step_ff(state: TiltupState, theta, theta_dot, yaw_rate, forward_speed, flywheel_speed,
+                    p: TiltupParams, ff: TiltupFeedforward):
+    """The step with a feed-forward (module docstring, "Feed-forward"); the shaped approach where it is off."""
+    if state.clock is None:
+        raise InputError("tiltup_step: the feed-forward needs state.clock (time since TILT_UP began)")
+    K = ff.samples
+    # k = round(τ/Δt): the clock accumulates Δt, so rounding recovers the grid index
+    k = np.floor(state.clock / ff.dt + 0.5).astype(np.int64)
+    kc = np.clip(k, 0, K - 1)
+    th_r, thd_r, thdd_r = ff.theta[kc], ff.theta_dot[kc], ff.theta_ddot[kc]
+    om_r, wf_r, v_r, u_r = ff.yaw_rate[kc], ff.flywheel_speed[kc], ff.forward_speed[kc], ff.torque[kc]
+    om_r_prev = ff.yaw_rate[np.maximum(kc - 1, 0)]
+    # on while 0 ≤ τ ≤ T_ff and the body is on the reference's side (the other side gets the shaped approach)
+    on = (k >= 0) & (k < K) & (theta * th_r > 0)
+
+    # θ̇_ref = θ̇_r − θ̇_max tanh(ω_n (θ − θ_r)/θ̇_max)   (off: the shaped approach to θ_t, θ̇_r = 0)
+    e = np.where(on, theta - th_r, pitch_error(theta, p))
+    rate_ref = np.where(on, thd_r, 0.0) - p.rise_rate_max * np.tanh(p.k_e * e / p.rise_rate_max)
+    # a = θ̈_r − k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref)
+    a = np.where(on, thdd_r, 0.0) - p.kd * (theta_dot - rate_ref) - p.ki * state.pitch_integral
+    # ρ = θ̈_r − f(θ_r, Ω_r, ω_f,r): the pitch acceleration of the torque feed-forward and the hull, which
+    # the pitch model f leaves out; solving f(θ, Ω, ω_f) = a − ρ gives Ω = Ω_r on the reference
+    rho = np.where(on, thdd_r - pitch_model(th_r, om_r, wf_r, p), 0.0)
+    om_raw = lift_yaw_rate(theta, a - rho, flywheel_speed, p)
+    # window [−Ω_max, Ω_max] while on (the reference brakes its rise with a negative yaw), else [0, Ω_max]
+    om_sat = np.clip(om_raw, np.where(on, -p.yaw_rate_max, 0.0), p.yaw_rate_max)
+    # slew limit on the deviation from the reference: Ω_c = b + clip(Ω* − b, ±α Δt),
+    # b = Ω_c,prev + (Ω_r,k − Ω_r,k−1) while on, b = Ω_c,prev off
+    b = state.yaw_rate_ref + np.where(on, om_r - om_r_prev, 0.0)
+    om_c = b + np.clip(om_sat - b, -p.yaw_slew * p.dt, p.yaw_slew * p.dt)
+    # ∫(θ̇ − θ̇_ref) ← clip(∫ + (θ̇ − θ̇_ref) Δt, ±limit), only while Ω_c is not limited
+    free = (om_raw == om_c) | ((np.abs(om_raw - om_c) < p.yaw_slew * p.dt) & (om_raw == om_sat))
+    pint = np.clip(state.pitch_integral + np.where(free, (theta_dot - rate_ref) * p.dt, 0.0),
+                   -p.pitch_integral_limit, p.pitch_integral_limit)
+    ey = om_c - yaw_rate
+    # ∫e ← clip(∫e + e Δt, ±limit)   (anti-windup)
+    integ = np.clip(state.yaw_integral + ey * p.dt, -p.yaw_integral_limit, p.yaw_integral_limit)
+    s, c = np.sin(theta), np.cos(theta)
+    # J_z(θ) = J_lying sin²θ + J_upright cos²θ
+    Jz = p.J_yaw_lying * s * s + p.J_yaw_upright * c * c
+    # M_z = J_z (k_Ω e + k_i ∫e) + g(x) − g(x_r): the reference's own gyroscopic moment g(x_r) is in u_r
+    g_r = np.where(on, _gyro_moment(th_r, thd_r, om_r, wf_r, p), 0.0)
+    Mz = Jz * (p.k_yaw * ey + p.k_yaw_i * integ) + _gyro_moment(theta, theta_dot, yaw_rate, flywheel_speed, p) - g_r
+    # τ_d = τ_d,r + r M_z / (2d),  τ_d,r = (τ_R,r − τ_L,r)/2
+    td = np.where(on, 0.5 * (u_r[:, 1] - u_r[:, 0]), 0.0) + p.r_over_2d * Mz
+    # τ_c = τ_c,r − k_drift (v − v_r) + k_θ (θ − θ_r) + k_v (v − v_r) + k_θ̇ (θ̇ − θ̇_r),  τ_c,r = (τ_L,r + τ_R,r)/2
+    track = ff.gain[0] * (theta - th_r) + ff.gain[1] * (forward_speed - v_r) + ff.gain[2] * (theta_dot - thd_r)
+    tc = (np.where(on, 0.5 * (u_r[:, 0] + u_r[:, 1]) + track, 0.0)
+          - p.drift_gain * (forward_speed - np.where(on, v_r, 0.0)))
+    # τ_f = τ_f,r + k_f (ω_f,r − ω_f)   (off: the speed servo to the nominal ω_f)
+    tf = np.where(on, u_r[:, 2], 0.0) + p.flywheel_gain * (np.where(on, wf_r, p.flywheel_speed) - flywheel_speed)
+    raw = np.stack([tc - td, tc + td, tf], axis=1)
+    cmd = np.clip(raw, -p.torque_limit, p.torque_limit)
+    return TiltupState(integ, pint, om_c, state.clock + p.dt), TiltupOutput(cmd, raw, om_c)

@@ -1,8 +1,12 @@
-"""``tiltup run [VEHICLE] [--controller lqr|mpc] [--seed N] [--plot out.png]``: one closed-loop run from lying.
+"""``tiltup run [VEHICLE] [--controller lqr|mpc] [--seed N] [--plot out.png] [--feedforward TRAJ.json]``: one
+closed-loop run from lying.
 
 Prints the mode timeline and the handover metrics (verification/metrics.py) with units.  Exit code
 0 when the run stands up and balances to the end, 1 when it does not (the reason is printed; for a
 vehicle that cannot lift off at all, the reduced model's verdict says why), 2 on bad input.
+``--feedforward``: a trajectory written by ``tiltup optimise --out`` that the tilt-up law follows
+(controllers/tiltup.py, "Feed-forward"; Python only, not in the C export); a file that cannot be
+read, did not solve, is another vehicle's or starts off the nominal flywheel speed is bad input.
 """
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ from plants.checks import InputError
 from plants.files import atomic_write
 from plants.reduced import analyse
 from .closed_loop import LoopSettings
-from .system import ControllerKind, run_single
+from .system import ControllerKind, controller_design, run_single, trajectory_feedforward
 
 _UNITS = {"_s": "s", "_rad": "deg", "_Nm": "N m", "_Nm_s": "N m/s", "_J": "J"}
 
@@ -36,6 +40,8 @@ def add_parser(sub):
     p.add_argument("--campaign", help="replay one trial of this campaign (file or built-in name) exactly: "
                                       "its drawn parameters and noise stream; --seed is then the root seed")
     p.add_argument("--trial", type=int, help="trial index to replay (with --campaign)")
+    p.add_argument("--feedforward", metavar="TRAJ", help="follow this optimised tilt-up (.json or .npz from "
+                                                         "tiltup optimise --out) as the tilt-up law's feed-forward")
     p.set_defaults(func=run)
 
 
@@ -121,6 +127,8 @@ def _write_plot(log, where, title):
 
 def run(args) -> int:
     if args.campaign is not None:
+        if args.feedforward is not None:
+            raise InputError("--feedforward: not with --campaign (a replay runs the campaign's own controller)")
         return _replay(args)
     if args.trial is not None:
         raise InputError("--trial needs --campaign (the campaign whose trial to replay)")
@@ -131,12 +139,26 @@ def run(args) -> int:
     if not (math.isfinite(args.flywheel_speed) and args.flywheel_speed >= 0):
         raise InputError(f"--flywheel-speed = {args.flywheel_speed!r}: must be a finite number >= 0 rad/s")
     sup = SupervisorSettings(handover_rule=HandoverRule(args.handover))
+    ff = None
+    if args.feedforward is not None:
+        # read and checked before the run: a bad file is one line naming it and exit 2, not a traceback
+        design = controller_design(args.vehicle)
+        try:
+            ff = trajectory_feedforward(design, args.feedforward)
+        except InputError as exc:
+            if str(exc).startswith(str(args.feedforward)):
+                raise
+            raise InputError(f"--feedforward {args.feedforward}: {exc}") from None
     res = run_single(args.vehicle, controller=ControllerKind(args.controller), seed=args.seed, supervisor=sup,
                      loop=LoopSettings(duration=args.duration, delay_samples=args.delay),
-                     flywheel_speed=args.flywheel_speed)
+                     flywheel_speed=args.flywheel_speed, feedforward=ff)
     v = res.design.vehicle
     print(f"tiltup run: {v.name}, {args.controller.upper()}, handover rule {args.handover}, seed {args.seed}, "
           f"{args.duration:g} s at {v.control.rate:g} Hz, delay {args.delay} period(s)")
+    if ff is not None:
+        t_tilt = next((t for t, m in res.timeline if m is Mode.TILT_UP), None)
+        print(f"feed-forward: {args.feedforward} ({ff.objective}-optimal, {ff.duration:.3f} s from the start of "
+              f"TILT_UP{'' if t_tilt is None else f' at {t_tilt:.3f} s'}; then the shaped approach)")
     print("mode timeline:")
     for t, m in res.timeline:
         print(f"  {t:8.3f} s  {m.name}")

@@ -21,14 +21,16 @@ from controllers.balance import MpcBalance, ScheduledLqr
 from controllers.estimators import TiltFilter, design_estimator, Estimator
 from controllers.handover import HandoverSet, design_handover_set
 from controllers.supervisor import Supervisor, SupervisorSettings
-from controllers.tiltup import TiltupParams, TiltupSettings, design_tiltup
+from controllers.tiltup import TiltupFeedforward, TiltupParams, TiltupSettings, check_feedforward, design_tiltup, \
+    feedforward_from_trajectory
 from plants.checks import InputError
 from plants.multibody import PlantModel
 from plants.sensors import ImuParams
 from plants.vehicle import Vehicle, load_vehicle
 from .closed_loop import ClosedLoop, LoopSettings, PlantBlock
 
-__all__ = ["ControllerKind", "ControllerDesign", "controller_design", "schedule_models", "build_system", "run_single"]
+__all__ = ["ControllerKind", "ControllerDesign", "controller_design", "schedule_models", "build_system", "run_single",
+           "feedforward_gain", "trajectory_feedforward"]
 
 
 class ControllerKind(enum.Enum):
@@ -74,13 +76,39 @@ def controller_design(vehicle, *, tiltup: TiltupSettings = TiltupSettings(),
     return _design_cached(v, tiltup, float(theta_max))
 
 
+def feedforward_gain(design: ControllerDesign) -> np.ndarray:
+    """(k_θ, k_v, k_θ̇) of the feed-forward's common-mode tracking: the balance LQR's common-mode row
+    at Ω = 0 and the nominal flywheel speed, τ_c = −½ (K_L + K_R)·x̃ on (θ, v, θ̇) (controllers/tiltup.py,
+    "Feed-forward"; u = u_eq − K (x − x_eq), balance state (s, θ, v, θ̇, Ω, ω_f))."""
+    K, _, _ = design.balance.schedule.gain(np.array([0.0]), np.array([design.vehicle.flywheel.nominal_speed]))
+    return -0.5 * (K[0, 0, 1:4] + K[0, 1, 1:4])
+
+
+def trajectory_feedforward(design: ControllerDesign, trajectory) -> TiltupFeedforward:
+    """The feed-forward of ``trajectory`` (controllers.trajectory.TiltupTrajectory, or a path to its
+    .json/.npz) for ``design``'s tilt-up law: sampled at the control period, with
+    :func:`feedforward_gain`; refuses (InputError) a failed trajectory, another vehicle's, or one that
+    starts more than 5 % off the nominal flywheel speed."""
+    if not hasattr(trajectory, "reference"):
+        from controllers.trajectory import TiltupTrajectory
+        trajectory = TiltupTrajectory.from_file(trajectory)
+    ff = feedforward_from_trajectory(trajectory, design.tiltup.dt, gain=feedforward_gain(design),
+                                     vehicle=design.vehicle.name)
+    check_feedforward(ff, design.tiltup, vehicle=design.vehicle.name)
+    return ff
+
+
 def build_system(design: ControllerDesign, *, n: int = 1, model: PlantModel | None = None,
                  controller: ControllerKind = ControllerKind.LQR,
                  supervisor: SupervisorSettings = SupervisorSettings(),
                  loop: LoopSettings = LoopSettings(), imu_params: ImuParams | None = None,
                  tilt_filter: TiltFilter = TiltFilter.KALMAN, compensate: bool = True, delay_samples=None,
-                 torque_scale=None, gyro_offset=None, accel_offset=None) -> ClosedLoop:
+                 torque_scale=None, gyro_offset=None, accel_offset=None, feedforward=None) -> ClosedLoop:
     """The closed loop for ``n`` trials of ``design``.
+
+    ``feedforward``: an optional controllers.tiltup.TiltupFeedforward (an optimised tilt-up, e.g. from
+    :func:`trajectory_feedforward`) that the supervisor's tilt-up law follows; checked against the
+    design's law and vehicle name (Python only: the C export has no feed-forward).
 
     ``model``: per-trial plant parameters (default: the design's vehicle n times); ``delay_samples``
     (n,) per-trial command delays (default: ``loop.delay_samples``); ``torque_scale``, ``gyro_offset``,
@@ -100,7 +128,9 @@ def build_system(design: ControllerDesign, *, n: int = 1, model: PlantModel | No
         from controllers.mpc_runtime import mpc_factory
         bal = MpcBalance(mpc_factory(v, design.balance), sch, brake_rate=supervisor.brake_rate,
                          dt=v.control_period, yaw_nodes=sch.yaw_rate)
-    sup = Supervisor(supervisor, design.tiltup, bal, design.handover)
+    if feedforward is not None:
+        check_feedforward(feedforward, design.tiltup, vehicle=v.name)
+    sup = Supervisor(supervisor, design.tiltup, bal, design.handover, feedforward=feedforward)
     return ClosedLoop(plant, est, sup, loop, delay_samples=delay_samples)
 
 
@@ -113,15 +143,17 @@ class SingleRun:
 
 def run_single(vehicle, *, controller: ControllerKind = ControllerKind.LQR, seed: int = 0,
                supervisor: SupervisorSettings = SupervisorSettings(), loop: LoopSettings = LoopSettings(),
-               flywheel_speed: float = 0.0, push=None, requirements=None) -> SingleRun:
-    """One closed-loop run from lying at rest (flywheel at ``flywheel_speed`` rad/s), noise from ``seed``."""
+               flywheel_speed: float = 0.0, push=None, requirements=None, feedforward=None) -> SingleRun:
+    """One closed-loop run from lying at rest (flywheel at ``flywheel_speed`` rad/s), noise from ``seed``;
+    ``feedforward`` as in :func:`build_system`."""
     from plants.scenario import resting_state
     from plants.sensors import trial_generators
     from .metrics import handover_details, mode_timeline, trial_metrics
     from .requirements import Requirements
     design = controller_design(vehicle)
     v = design.vehicle
-    system = build_system(design, n=1, controller=controller, supervisor=supervisor, loop=loop)
+    system = build_system(design, n=1, controller=controller, supervisor=supervisor, loop=loop,
+                          feedforward=feedforward)
     x0 = resting_state(v, flywheel_speed=flywheel_speed)[None]
     log = system.run(x0, trial_generators(seed, 1), push=push)
     req = requirements if requirements is not None else Requirements()
