@@ -1,13 +1,13 @@
 <?xml version='1.0' encoding='utf-8'?>
-<testsuites name="tiltup verify" tests="11" failures="2">
-  <testsuite name="tiltup.verify.default" tests="11" failures="2" errors="0" skipped="0">
+<testsuites name="tiltup verify" tests="11" failures="0">
+  <testsuite name="tiltup.verify.default" tests="11" failures="0" errors="0" skipped="0">
     <properties>
       <property name="campaign_file" value="/work/main/verification/campaigns/default.toml" />
       <property name="vehicle" value="reference" />
       <property name="controller" value="lqr" />
       <property name="root_seed" value="20261213" />
       <property name="trials" value="300" />
-      <property name="failures" value="13" />
+      <property name="failures" value="7" />
       <property name="confidence" value="0.95" />
       <property name="target_failure_rate" value="0.05" />
     </properties>
@@ -16,32 +16,31 @@
         <property name="statement" value="handover to BALANCE within 14 s" />
         <property name="trials" value="300" />
         <property name="applicable" value="300" />
-        <property name="failures" value="13" />
+        <property name="failures" value="2" />
         <property name="worst_margin" value="-1" />
-        <property name="worst_trial" value="36" />
-        <property name="failure_rate_upper" value="0.0680134" />
+        <property name="worst_trial" value="78" />
+        <property name="failure_rate_upper" value="0.0208362" />
       </properties>
-      <failure message="handover_within: 13 of 300 trials fail; failure-rate upper bound 0.06801 at 95 % exceeds the target 0.05 (handover to BALANCE within 14 s)" type="RequirementNotMet">handover_within: 13 of 300 trials fail; failure-rate upper bound 0.06801 at 95 % exceeds the target 0.05 (handover to BALANCE within 14 s)</failure>
     </testcase>
     <testcase classname="tiltup.verify.default" name="tilt_bound" time="0">
       <properties>
         <property name="statement" value="|θ| &lt; 10° for 2 s after the handover and never falls in BALANCE" />
         <property name="trials" value="300" />
-        <property name="applicable" value="293" />
-        <property name="failures" value="1" />
-        <property name="worst_margin" value="-0.0122937" />
-        <property name="worst_trial" value="174" />
-        <property name="failure_rate_upper" value="0.0157146" />
+        <property name="applicable" value="298" />
+        <property name="failures" value="5" />
+        <property name="worst_margin" value="-1" />
+        <property name="worst_trial" value="3" />
+        <property name="failure_rate_upper" value="0.0347222" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="command_jump" time="0">
       <properties>
         <property name="statement" value="command jump at the switch ≤ 10 % of the wheel torque limit" />
         <property name="trials" value="300" />
-        <property name="applicable" value="293" />
+        <property name="applicable" value="298" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.857671" />
-        <property name="worst_trial" value="228" />
+        <property name="worst_margin" value="0.86271" />
+        <property name="worst_trial" value="246" />
         <property name="failure_rate_upper" value="0.00993608" />
       </properties>
     </testcase>
@@ -49,10 +48,10 @@
       <properties>
         <property name="statement" value="torque rate within its limit for 200 ms after the switch" />
         <property name="trials" value="300" />
-        <property name="applicable" value="293" />
+        <property name="applicable" value="298" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1e-09" />
-        <property name="worst_trial" value="43" />
+        <property name="worst_trial" value="22" />
         <property name="failure_rate_upper" value="0.00993608" />
       </properties>
     </testcase>
@@ -61,10 +60,10 @@
         <property name="statement" value="unclipped command saturated ≤ 100 ms" />
         <property name="trials" value="300" />
         <property name="applicable" value="300" />
-        <property name="failures" value="7" />
+        <property name="failures" value="2" />
         <property name="worst_margin" value="-1" />
-        <property name="worst_trial" value="36" />
-        <property name="failure_rate_upper" value="0.0433787" />
+        <property name="worst_trial" value="78" />
+        <property name="failure_rate_upper" value="0.0208362" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="single_handover" time="0">
@@ -72,28 +71,28 @@
         <property name="statement" value="exactly one handover, no switch after a dwell &lt; 0.5 s" />
         <property name="trials" value="300" />
         <property name="applicable" value="300" />
-        <property name="failures" value="7" />
+        <property name="failures" value="2" />
         <property name="worst_margin" value="-0.25" />
-        <property name="worst_trial" value="36" />
-        <property name="failure_rate_upper" value="0.0433787" />
+        <property name="worst_trial" value="78" />
+        <property name="failure_rate_upper" value="0.0208362" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="settling" time="0">
       <properties>
         <property name="statement" value="settled within 2° within 1 s of the handover" />
         <property name="trials" value="300" />
-        <property name="applicable" value="293" />
-        <property name="failures" value="0" />
-        <property name="worst_margin" value="0.724" />
-        <property name="worst_trial" value="266" />
-        <property name="failure_rate_upper" value="0.00993608" />
+        <property name="applicable" value="298" />
+        <property name="failures" value="2" />
+        <property name="worst_margin" value="-1" />
+        <property name="worst_trial" value="3" />
+        <property name="failure_rate_upper" value="0.0208362" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="no_slip" time="0">
       <properties>
         <property name="statement" value="wheel slip in BALANCE ≤ 10 ms" />
         <property name="trials" value="300" />
-        <property name="applicable" value="293" />
+        <property name="applicable" value="298" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1" />
         <property name="worst_trial" value="0" />
@@ -104,11 +103,11 @@
       <properties>
         <property name="statement" value="|θ̂ − θ| at the switch &lt; 1°" />
         <property name="trials" value="300" />
-        <property name="applicable" value="293" />
-        <property name="failures" value="0" />
-        <property name="worst_margin" value="0.226293" />
-        <property name="worst_trial" value="174" />
-        <property name="failure_rate_upper" value="0.00993608" />
+        <property name="applicable" value="298" />
+        <property name="failures" value="2" />
+        <property name="worst_margin" value="-1" />
+        <property name="worst_trial" value="3" />
+        <property name="failure_rate_upper" value="0.0208362" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="simulation_valid" time="0">
@@ -125,12 +124,11 @@
     <testcase classname="tiltup.verify.default" name="trial_pass_rate" time="0">
       <properties>
         <property name="trials" value="300" />
-        <property name="failures" value="13" />
-        <property name="failure_rate_upper" value="0.0680134" />
-        <property name="wilson_low" value="0.0254964" />
-        <property name="wilson_high" value="0.0727175" />
+        <property name="failures" value="7" />
+        <property name="failure_rate_upper" value="0.0433787" />
+        <property name="wilson_low" value="0.0113477" />
+        <property name="wilson_high" value="0.047372" />
       </properties>
-      <failure message="13 of 300 trials fail; upper bound 0.06801 at 95 % exceeds the target 0.05; 410 trials with at most 13 failures would be needed" type="RequirementNotMet">13 of 300 trials fail; upper bound 0.06801 at 95 % exceeds the target 0.05; 410 trials with at most 13 failures would be needed</failure>
     </testcase>
   </testsuite>
 </testsuites>
