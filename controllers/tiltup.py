@@ -63,8 +63,8 @@ Feed-forward (optional, Python only).  A solved trajectory of controllers/trajec
 is within its duration T_ff, and the body lies on the reference's side.  The optimiser drives the
 pitch with the common-mode wheel torque as much as with the yaw (in the time optimum of the
 reference vehicle θ̈_r and the pitch model above differ by up to ≈ 40 rad/s² during the rise, and
-the final 25 ms brake θ̇ from −2 to 0 rad/s with the wheels alone), so the torques themselves are fed
-forward and the law closes its loops on the deviations from the reference:
+its final 25 ms brake θ̇ from −2.1 to +0.5 rad/s mostly with the wheels), so the torques themselves are
+fed forward and the law closes its loops on the deviations from the reference:
 
     θ̇_ref = θ̇_r − θ̇_max tanh(ω_n (θ − θ_r)/θ̇_max),   a = θ̈_r − k_v (θ̇ − θ̇_ref) − k_i ∫(θ̇ − θ̇_ref) dt
     ρ = θ̈_r − f(θ_r, Ω_r, ω_f,r),   f(θ, Ω, ω_f) = sinθ (m g h − H Ω + c Ω² cosθ) / J

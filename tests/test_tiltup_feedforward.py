@@ -14,7 +14,7 @@ The trajectory is the time optimum of the reference vehicle on the default grid 
 once per module), to the final set θ ≤ θ_t = 5°, |θ̇| ≤ 0.1 rad/s, |v| ≤ 0.1 m/s instead of the
 optimiser's default 10°, 0.5 rad/s, 0.5 m/s: the default corner lies at V ≈ 8 ρ of the verified
 handover set, and its end (θ̇ = +0.5 rad/s away from the upright) is left to the shaped approach,
-which loses the body there (measured: it falls back to ≈ 50° and rises again).
+which loses the body there (measured, seed 0: no handover within 4 s of the start of TILT_UP).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ import pytest
 
 from controllers.balance import ScheduledLqr
 from controllers.supervisor import Mode, Supervisor, SupervisorSettings
-from controllers.tiltup import (TiltupError, TiltupFeedforward, TiltupLaw, TiltupState, check_feedforward,
+from controllers.tiltup import (TiltupError, TiltupLaw, TiltupState, check_feedforward,
                                 feedforward_from_trajectory, tiltup_step)
 from controllers.trajectory import Objective, OptimiserSettings, optimise_tiltup
 from plants import state as S
@@ -319,3 +319,13 @@ def test_cli_run_bad_feedforward_file_is_one_line_exit_2(traj, tmp_path, capsys)
     assert main(["run", "reference", "--feedforward", str(junk)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(junk) in err[0]
+
+
+def test_cli_optimise_final_set_options_are_checked(capsys):
+    """``tiltup optimise --final-theta`` etc. (the trajectory a feed-forward needs): bad values exit 2."""
+    assert main(["optimise", "reference", "--final-theta", "95"]) == 2
+    assert "final_theta_max" in capsys.readouterr().err
+    assert main(["optimise", "reference", "--final-theta", "nan"]) == 2
+    assert "--final-theta" in capsys.readouterr().err
+    assert main(["optimise", "reference", "--final-forward-speed", "-1"]) == 2
+    assert "final_forward_speed" in capsys.readouterr().err

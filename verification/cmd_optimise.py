@@ -34,6 +34,10 @@ def add_parser(sub):
     p.add_argument("--lying-intervals", type=int, metavar="N", help="shooting intervals lying on the hull (default 16)")
     p.add_argument("--rising-intervals", type=int, metavar="N", help="shooting intervals of the rise (default 24)")
     p.add_argument("--max-iter", type=int, metavar="N", help="ipopt iteration cap (default 500)")
+    p.add_argument("--final-theta", type=float, metavar="DEG",
+                   help="final pitch bound theta(T) <= this, deg (default 10; 5 for a tilt-up feed-forward)")
+    p.add_argument("--final-theta-dot", type=float, metavar="RAD_S", help="|theta_dot(T)| bound, rad/s (default 0.5)")
+    p.add_argument("--final-forward-speed", type=float, metavar="M_S", help="|v(T)| bound, m/s (default 0.5)")
     p.add_argument("--no-replay", action="store_true", help="skip the open-loop replay on the plant")
     p.add_argument("--replay-tolerance", type=float, default=0.5, metavar="DEG",
                    help="the replay may end this far above the final pitch bound, deg (default 0.5)")
@@ -90,6 +94,13 @@ def run(args) -> int:
         val = getattr(args, opt)
         if val is not None:
             kw[field_name] = val
+    if args.final_theta is not None:
+        if not math.isfinite(args.final_theta):
+            raise InputError(f"--final-theta = {args.final_theta!r}: must be a finite angle in deg")
+        kw["final_theta_max"] = math.radians(args.final_theta)
+    for opt in ("final_theta_dot", "final_forward_speed"):
+        if getattr(args, opt) is not None:
+            kw[opt] = getattr(args, opt)
     settings = OptimiserSettings(**kw)
     traj = optimise_tiltup(args.vehicle, objective=args.objective, settings=settings)
     replay = None
