@@ -79,8 +79,8 @@ optimum brakes its rise with a negative yaw) and the slew limit acts on the devi
     τ_f = τ_f,r + k_f (ω_f,r − ω_f)
 
 with τ_c,r = (τ_L,r + τ_R,r)/2, τ_d,r = (τ_R,r − τ_L,r)/2.  The common-mode tracking gain
-(k_θ, k_v, k_θ̇) is the field's answer near the upright, where the yaw has lost its lift authority
-(sinθ → 0) and the wheels have ≈ 200 rad/s² per N m: verification.system.trajectory_feedforward takes
+(k_θ, k_v, k_θ̇) does the tracking near the upright, where the yaw has lost its lift authority
+(sinθ → 0) and the wheels have ≈ 200 rad/s² of pitch acceleration per N m: verification.system.trajectory_feedforward takes
 the balance LQR's common-mode row at Ω = 0 (reference: 5.9 N m/rad, 1.07 N m s/m, 0.56 N m s/rad).
 Without it the time optimum of the reference vehicle, tracked through Ω alone, fell through the
 upright in the last 50 ms.  After the reference (τ > T_ff), and for a body on the other side, the law
