@@ -442,11 +442,24 @@ def update_stick(stick, aux: Aux, mu, stick_velocity):
 def rk4_step(x, tau_cmd, stick, model: PlantModel, dt, hold=None, mu_override=None):
     """One RK4 step with frozen contact modes; returns (x_next, aux at the start of the step).
 
-    All trials rolling without a hold: the fast path in the transposed layout (:func:`_rk4_rolling`);
-    otherwise four evaluations of :func:`rhs`.
+    Trials rolling without a hold take the fast path in the transposed layout (:func:`_rk4_rolling`),
+    the others four evaluations of :func:`rhs_general`; a mixed batch is split once per step.
     """
-    if (hold is None or not len(hold.speeds)) and stick.all():
+    fast = rolling_rows(stick, hold)
+    if fast.all():
         return _rk4_rolling(x, tau_cmd, model, dt)
+    if fast.any():
+        # Mixed modes: the rolling trials take the fused fast step and the rest the general one, merged
+        # once per step (trials do not interact).  A rolling trial then gets the same arithmetic
+        # whatever the other trials of its batch do.
+        n = x.shape[0]
+        fi, gi, sub_f, sub_g = _split_models(model, fast)
+        x_f, a_f = _rk4_rolling(x[fi], tau_cmd[fi], sub_f, dt)
+        mo = mu_override if mu_override is None or np.ndim(mu_override) == 0 else np.asarray(mu_override)[gi]
+        x_g, a_g = rk4_step(x[gi], tau_cmd[gi], stick[gi], sub_g, dt, None, mo)
+        out = np.empty((n, S.NX))
+        out[fi], out[gi] = x_f, x_g
+        return out, _merge_aux(n, fi, gi, a_f, a_g)
     k1, aux = rhs(x, tau_cmd, stick, model, hold, mu_override=mu_override)
     k2, _ = rhs(x + 0.5 * dt * k1, tau_cmd, stick, model, hold, mu_override=mu_override)
     k3, _ = rhs(x + 0.5 * dt * k2, tau_cmd, stick, model, hold, mu_override=mu_override)
@@ -826,19 +839,45 @@ def subset_model(model: PlantModel, idx) -> PlantModel:
     return sub
 
 
+# Memo of the last few splits: (id(model), fast mask bytes) -> (model, fi, gi, fast subset, general subset).
+# The contact modes are frozen over an RK4 step and usually for many steps, so the same split recurs
+# (at 250 trials, building the two subsets at every evaluation was 8 % of a campaign's time).  The
+# entry holds the model itself, so its id cannot be reused while it is cached; a pure cache: a miss
+# builds the same subsets.
+_SPLITS: dict = {}
+_SPLITS_MAX = 4
+
+
+def _split_models(model, fast):
+    key = (id(model), fast.tobytes())
+    hit = _SPLITS.get(key)
+    if hit is None:
+        fi, gi = np.flatnonzero(fast), np.flatnonzero(~fast)
+        hit = (model, fi, gi, subset_model(model, fi), subset_model(model, gi))
+        if len(_SPLITS) >= _SPLITS_MAX:
+            _SPLITS.pop(next(iter(_SPLITS)))
+        _SPLITS[key] = hit
+    return hit[1:]
+
+
 def _rhs_split(x, tau_cmd, stick, model, fast, mu_override):
     """Fast path on the rolling trials, general path on the rest; outputs merged in trial order."""
     n = x.shape[0]
-    fi, gi = np.flatnonzero(fast), np.flatnonzero(~fast)
-    xd_f, a_f = rhs_rolling(x[fi], tau_cmd[fi], subset_model(model, fi))
+    fi, gi, sub_f, sub_g = _split_models(model, fast)
+    xd_f, a_f = rhs_rolling(x[fi], tau_cmd[fi], sub_f)
     mo = mu_override if mu_override is None or np.ndim(mu_override) == 0 else np.asarray(mu_override)[gi]
-    xd_g, a_g = rhs_general(x[gi], tau_cmd[gi], stick[gi], subset_model(model, gi), None, mu_override=mo)
+    xd_g, a_g = rhs_general(x[gi], tau_cmd[gi], stick[gi], sub_g, None, mu_override=mo)
     xdot = np.empty((n, S.NX))
     xdot[fi], xdot[gi] = xd_f, xd_g
+    return xdot, _merge_aux(n, fi, gi, a_f, a_g)
+
+
+def _merge_aux(n, fi, gi, a_f, a_g) -> "Aux":
+    """One Aux in trial order from those of the subsets fi and gi."""
     fields = {}
     for name in ("normal", "ground", "slip", "hull_normal", "tau", "hold"):
         ef, eg = getattr(a_f, name), getattr(a_g, name)
         out = np.empty((n,) + ef.shape[1:])
         out[fi], out[gi] = ef, eg
         fields[name] = out
-    return xdot, Aux(**fields)
+    return Aux(**fields)

@@ -81,7 +81,7 @@ class Stats:
 
 @dataclass(frozen=True)
 class BenchRow:
-    row: int                         #: number in issue 10's table (1..6)
+    row: int                         #: number in issue 10's table (1..6; 7 is issue 8's campaign figure)
     name: str                        #: what is timed, with the case (batch size, …)
     per: str                         #: the unit of work of one sample, e.g. "trial-step"
     ours: Stats                      #: seconds per ``per``, wall clock
@@ -371,6 +371,7 @@ OPTIONAL_ROWS: list[tuple[int, str, str]] = [
     (3, "verification.bench_rows_mpc", "bench_mpc_row"),
     (5, "verification.bench_rows_c", "bench_c_row"),
     (6, "verification.bench_rows_loop", "campaign_row"),
+    (7, "verification.bench_rows_loop", "campaign_1000_row"),
 ]
 
 

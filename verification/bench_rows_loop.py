@@ -47,6 +47,18 @@ per-trial metrics are compared for equality (trial i depends only on its own str
 chunk, never on the worker).  ``--quick`` runs 4 trials × 2 s with the toy trial function
 (verification/testing.py, no physics): it exercises the row and the runner's inline and pool
 paths, but its speed-up is only process start-up overhead.
+
+Row 7: issue 8's campaign figure, 1,000 trials × 10 s on LQR with 2 workers
+---------------------------------------------------------------------------
+The built-in ``quick`` campaign (its uncertainty, start lying with the flywheel spun up, and
+requirements) with 1,000 trials of 10 s and ``batch`` = :data:`ROW7_BATCH` (a chunk per worker
+and round: large batches amortise numpy's per-call cost), run end to end with 2 workers in a fresh
+spawned process into a fresh store, as ``tiltup verify`` would.  Goal: under 2 minutes on this
+2-core machine.  The baseline is baseline A of row 2 (the same closed loop with a per-period
+``solve_ivp`` plant) measured in the same run on a sample of :data:`ROW7_SAMPLE` trials of 10 s,
+scaled to 1,000 trials and spread ideally over 2 cores: ratio = (1,000 × its wall per trial / 2) /
+our wall.  ``--quick`` runs 40 trials × 1 s with the toy trial function (no physics) and a
+1-trial × 0.2 s baseline.
 """
 from __future__ import annotations
 
@@ -64,6 +76,9 @@ from .bench import CPU, WALL, BenchRow, Stats
 
 ROW2_GOAL = 20.0                     #: ratio per trial (issue 10)
 ROW6_GOAL = "near 2x with 2 workers"
+ROW7_GOAL_S = 120.0                  #: s, 1,000 trials × 10 s on 2 cores (issue 8)
+ROW7_BATCH = 250                     #: trials per chunk in row 7
+ROW7_SAMPLE = 2                      #: trials of the solve_ivp baseline in row 7
 THETA_START = math.radians(3.0)      #: rad, balancing start of baseline B and its like-for-like case
 RTOL, ATOL = 1e-6, 1e-9              #: solve_ivp tolerances of baseline A (as row 1's baseline)
 RATE_UNIT = "trial-periods/s"        #: row 2's rate: 2 ms control periods simulated per second, all trials
@@ -521,3 +536,36 @@ def campaign_row(quick: bool) -> BenchRow:
                     ours=Stats.of([two["wall_s"] / work]), baseline=Stats.of([one["wall_s"] / work]),
                     baseline_name="the same campaign with 1 worker (inline), fresh process, fresh store",
                     goal=f"{ROW6_GOAL} (>= 1.8x)", met=bool(speedup >= 1.8 and same), note=note)
+
+
+# --- row 7: issue 8's figure, 1,000 × 10 s with 2 workers -------------------------------------
+
+def campaign_1000_row(quick: bool) -> BenchRow:
+    """Row 7: 1,000 quick-campaign trials × 10 s, 2 workers, against the solve_ivp loop on a sample."""
+    from .campaign import DEFAULT_TRIAL_FN
+    trials, duration, batch = (40, 1.0, 10) if quick else (1000, 10.0, ROW7_BATCH)
+    fn = TOY_TRIAL_FN if quick else DEFAULT_TRIAL_FN
+    with tempfile.TemporaryDirectory(prefix="tiltup-bench-1000-") as tmp:
+        ours = _timed_campaign(2, trials, duration, batch, tmp, fn)
+    design = _design(quick)
+    sample, dur_b = (1, 0.2) if quick else (ROW7_SAMPLE, duration)
+    walls, cpus = np.empty(sample), np.empty(sample)
+    for i in range(sample):
+        w, c, _, _ = _baseline_a(design, dur_b)
+        walls[i], cpus[i] = w, c                     # s per control period, one trial
+    periods = duration / design.vehicle.control_period
+    base_wall = trials * float(np.median(walls)) * periods / 2     # ideally spread over 2 cores
+    base_cpu = trials * float(np.median(cpus)) * periods
+    work = trials * duration
+    met = bool(ours["wall_s"] < ROW7_GOAL_S) if not quick else None
+    note = (f"{trials} trials x {duration:g} s, batch {batch}, 2 workers: wall {ours['wall_s']:.1f} s (fresh process "
+            f"to exit, design in each worker included), CPU {ours['cpu_s']:.1f} s, {ours['passed']}/{trials} passed, "
+            f"load average {ours['load']:.1f} at the start; baseline: the solve_ivp loop on {sample} trial(s) of "
+            f"{dur_b:g} s, {np.median(walls) * 1e3:.2f} ms wall / {np.median(cpus) * 1e3:.2f} ms CPU per period, "
+            f"i.e. {base_wall:.0f} s wall for {trials} trials on 2 cores ({base_cpu:.0f} s CPU)")
+    return BenchRow(row=7, name=f"campaign, {trials} x {duration:g} s{', toy trial' if quick else ''}, 2 workers",
+                    per="trial-second", ours=Stats.of([ours["wall_s"] / work]),
+                    baseline=Stats.of([base_wall / work]),
+                    baseline_name=f"per-period solve_ivp closed loop (row 2 baseline A), {sample} trial(s), x{trials} / 2 cores",
+                    goal=f"{trials} x {duration:g} s in < {ROW7_GOAL_S:g} s wall" if not quick else "",
+                    met=met, ours_cpu_median=ours["cpu_s"] / work, baseline_cpu_median=base_cpu / work, note=note)
