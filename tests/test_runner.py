@@ -222,3 +222,31 @@ def test_falsifier_is_seeded_and_budgeted(tmp_path):
     from plants.checks import InputError
     with pytest.raises(InputError, match="budget"):
         falsify(_bowl(tmp_path, budget=30), toy_bowl)
+
+
+def test_fingerprint_follows_the_trial_code(tmp_path, monkeypatch):
+    """A store written by another version of the plant/controller code is refused, not resumed."""
+    import shutil
+    from pathlib import Path
+    from verification import campaign as C
+    c = load_campaign("quick")
+    here = C.__file__
+    version = C.code_version()
+    assert len(version) == 64 and C.fingerprint(c) == C.fingerprint(c)
+    # a copy of the trial code elsewhere hashes the same (paths relative to the package root) ...
+    root = tmp_path / "tree"
+    for entry in C._TRIAL_CODE:
+        src = Path(here).resolve().parent.parent / entry
+        dst = root / entry
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(src, dst) if src.is_dir() else shutil.copy2(src, dst)
+    monkeypatch.setattr(C, "__file__", str(root / "verification" / "campaign.py"))
+    assert C.code_version() == version
+    db = tmp_path / "s.sqlite"
+    TrialStore(db, fingerprint=C.fingerprint(c)).close()
+    # ... one changed byte in a controller changes it, and the store then refuses the campaign
+    law = root / "controllers" / "tiltup.py"
+    law.write_bytes(law.read_bytes() + b"\n")
+    assert C.code_version() != version
+    with pytest.raises(StoreError, match="different campaign or code version"):
+        TrialStore(db, fingerprint=C.fingerprint(c))
