@@ -216,9 +216,14 @@ def test_falsifier_finds_the_known_worst_case_and_it_replays(tmp_path):
 
 
 def test_falsifier_is_seeded_and_budgeted(tmp_path):
-    a = falsify(_bowl(tmp_path, budget=100, seed=5), toy_bowl)
+    seen = []
+    a = falsify(_bowl(tmp_path, budget=100, seed=5), toy_bowl, progress=lambda *g: seen.append(g))
     b = falsify(_bowl(tmp_path, budget=100, seed=5), toy_bowl)
     assert a.worst == b.worst and a.evaluations == b.evaluations <= 100
+    # progress: one call per generation, simulations counted up to the total, best margin non-increasing
+    assert [g[0] for g in seen] == list(range(1, a.generations + 1))
+    assert seen[-1][1] == a.evaluations and all(x[2] >= y[2] for x, y in zip(seen, seen[1:]))
+    assert seen[-1][2] == a.worst.min_margin
     from plants.checks import InputError
     with pytest.raises(InputError, match="budget"):
         falsify(_bowl(tmp_path, budget=30), toy_bowl)

@@ -68,7 +68,10 @@ def run(args) -> int:
         fal = None
         if campaign.falsify.budget > 0 and not args.no_falsify:
             print(f"falsifying: up to {campaign.falsify.budget} simulations", file=sys.stderr)
-            fal = falsify(campaign, ref)
+            def report_generation(gen, sims, best):
+                print(f"  falsify: generation {gen}, {sims} simulations, smallest margin {best:.4g}",
+                      file=sys.stderr, flush=True)
+            fal = falsify(campaign, ref, progress=None if args.no_progress else report_generation)
         summary = summarise(campaign, store, falsification=fal, run=rep)
         write_report(summary, store, out)
     o = summary.overall

@@ -116,8 +116,12 @@ class FalsifyResult(NamedTuple):
 
 
 def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = None,
-            nominal: dict | None = None) -> FalsifyResult:
-    """Search the campaign's box for the smallest margin (module docstring)."""
+            nominal: dict | None = None, progress=None) -> FalsifyResult:
+    """Search the campaign's box for the smallest margin (module docstring).
+
+    ``progress``: optional callable ``progress(generation, simulations, best_margin)`` after each
+    generation (the CLI prints a line; the search itself does not depend on it).
+    """
     if settings is not None:
         campaign = _with_falsify(campaign, settings)
     s = campaign.falsify
@@ -158,6 +162,8 @@ def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = 
 
     def callback(intermediate_result):
         history.append(float(intermediate_result.fun))
+        if progress is not None:
+            progress(len(history), count, float(np.min(fs[:count])))
 
     res = differential_evolution(
         objective, [(dm.low, dm.high) for dm in dims], popsize=s.popsize, maxiter=maxiter, tol=0.0, atol=0.0,
