@@ -77,7 +77,7 @@ from .bench import CPU, WALL, BenchRow, Stats
 ROW2_GOAL = 20.0                     #: ratio per trial (issue 10)
 ROW6_GOAL = "near 2x with 2 workers"
 ROW7_GOAL_S = 120.0                  #: s, 1,000 trials × 10 s on 2 cores (issue 8)
-ROW7_BATCH = 250                     #: trials per chunk in row 7
+ROW7_BATCH = 500                     #: trials per chunk in row 7
 ROW7_SAMPLE = 2                      #: trials of the solve_ivp baseline in row 7
 THETA_START = math.radians(3.0)      #: rad, balancing start of baseline B and its like-for-like case
 RTOL, ATOL = 1e-6, 1e-9              #: solve_ivp tolerances of baseline A (as row 1's baseline)
