@@ -227,3 +227,34 @@ def test_margins_failures_and_not_applicable():
 def test_thresholds_are_configurable():
     m = margins(GOOD, Requirements(handover_within_s=2.0, command_jump_fraction=0.04))
     assert m["handover_within"] == pytest.approx(-0.5) and m["command_jump"] == pytest.approx(-0.25)
+
+
+def test_draws_are_conditioned_on_a_valid_vehicle(tmp_path):
+    """Independent inertia draws can break the triangle inequality; such sets are redrawn (counted)."""
+    from verification.campaign import REDRAWS_KEY, ImpossibleTrialError
+    from plants.vehicle import VehicleError
+    src = tmp_path / "wide.toml"
+    src.write_text('name = "wide"\nvehicle = "reference"\ncontroller = "lqr"\ntrials = 60\nseed = 7\n[uncertainty]\n'
+                   '"chassis.inertia[0]" = { dist = "normal", rel_sigma = 0.4 }\n'
+                   '"chassis.inertia[1]" = { dist = "normal", rel_sigma = 0.4 }\n'
+                   '"chassis.inertia[2]" = { dist = "normal", rel_sigma = 0.4 }\n')
+    c = load_campaign(src)
+    base = load_vehicle(c.vehicle)
+    nom = nominal_parameters(c, base)
+    redrawn = 0
+    for i in range(60):
+        raw = sample_parameters(c, TrialSpec(i, c.seed).rng(), nom)
+        p, _ = draw_trial(c, TrialSpec(i, c.seed), nom, base)
+        apply_parameters(base, p)                               # valid by construction
+        if REDRAWS_KEY in p:
+            redrawn += 1
+            with pytest.raises(VehicleError):                   # the first draw really was impossible
+                apply_parameters(base, raw)
+        else:
+            assert p == raw                                     # a valid first draw is kept as it is
+        assert draw_trial(c, TrialSpec(i, c.seed), nom, base)[0] == p    # reproducible
+    assert redrawn > 0
+    # explicit parameters that make the body impossible cannot be redrawn
+    bad = (("chassis.inertia[0]", 1.0), ("chassis.inertia[1]", 0.01), ("chassis.inertia[2]", 0.01))
+    with pytest.raises(ImpossibleTrialError, match="trial 3: no physically valid vehicle"):
+        draw_trial(c, TrialSpec(3, c.seed, params=bad), nom, base)

@@ -615,13 +615,47 @@ def sample_parameters(campaign: Campaign, rng: np.random.Generator, nominal: Map
     return out
 
 
-def draw_trial(campaign: Campaign, spec: TrialSpec, nominal: Mapping[str, float]):
+#: at most this many redraws of a trial's parameters in search of a physically valid vehicle
+MAX_REDRAWS = 100
+#: knob recording how many parameter sets of a trial were drawn and rejected (absent when none)
+REDRAWS_KEY = "sampling.redraws"
+
+
+class ImpossibleTrialError(InputError):
+    """A trial's parameters give no valid vehicle (and redrawing cannot change that)."""
+
+
+def draw_trial(campaign: Campaign, spec: TrialSpec, nominal: Mapping[str, float], vehicle: Vehicle | None = None):
     """``(params, rng)`` for one trial: drawn parameters with ``spec.params`` applied, and the
-    generator positioned after the parameter draws, ready for the simulation's noise."""
+    generator positioned after the parameter draws, ready for the simulation's noise.
+
+    With ``vehicle`` (the campaign's base vehicle) the draw is conditioned on a physically valid
+    body: independent draws can give, e.g., principal inertias that violate the triangle
+    inequality (I₀ ≤ I₁ + I₂), which no rigid body has.  Such a set is rejected and the whole set
+    drawn again from the same stream (rejection sampling: the distributions become those
+    conditioned on a valid vehicle), at most MAX_REDRAWS times; the count is recorded in the trial's
+    parameters as ``sampling.redraws``.  A set made invalid by the explicit ``spec.params`` alone
+    (a falsifier point, a replay) cannot be redrawn and raises :class:`ImpossibleTrialError`.
+    """
     rng = spec.rng()
-    params = sample_parameters(campaign, rng, nominal)
-    if spec.params is not None:
-        params.update({k: float(v) for k, v in spec.params})
+    explicit = {} if spec.params is None else {k: float(v) for k, v in spec.params}
+    redraws = 0
+    while True:
+        params = sample_parameters(campaign, rng, nominal)
+        params.update(explicit)
+        if vehicle is None:
+            return params, rng
+        try:
+            apply_parameters(vehicle, params)
+            break
+        except VehicleError as exc:
+            redraws += 1
+            drawn = set(campaign.distributions) - set(explicit)
+            if redraws > MAX_REDRAWS or not drawn:
+                raise ImpossibleTrialError(f"{campaign.source}: trial {spec.index}: no physically valid vehicle "
+                                           f"after {redraws} draw(s): {exc}") from None
+    if redraws:
+        params[REDRAWS_KEY] = float(redraws)
     return params, rng
 
 

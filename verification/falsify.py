@@ -38,7 +38,9 @@ import numpy as np
 from scipy.optimize import differential_evolution
 
 from plants.checks import InputError
-from .campaign import Campaign, FalsifySettings, Fixed, TrialSpec, fingerprint, nominal_parameters
+from plants.vehicle import VehicleError, load_vehicle
+from .campaign import (Campaign, FalsifySettings, Fixed, TrialSpec, apply_parameters, fingerprint,
+                       nominal_parameters)
 from .requirements import margins as margins_of, min_margin
 from .runner import resolve_trial_fn, trial_fn_name
 
@@ -113,6 +115,7 @@ class FalsifyResult(NamedTuple):
     generations: int
     dims: tuple[str, ...]
     history: np.ndarray                 #: best objective after each generation
+    invalid: int = 0                    #: search points that give no valid vehicle (not simulated, margin +1)
 
 
 def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = None,
@@ -140,24 +143,32 @@ def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = 
     fs = np.empty(s.budget)
     cases: list[dict] = [None] * s.budget
     count = 0
+    invalid = 0
     history = []
+    base = load_vehicle(campaign.vehicle)
 
     def objective(xt):
         nonlocal count
         x = np.atleast_2d(np.asarray(xt).T)          # (S, d)
         if count + len(x) > s.budget:
             raise RuntimeError("falsifier exceeded its budget (scipy called more often than planned)")
+        nonlocal invalid
         params = [_params(campaign, dims, xi, nominal) for xi in x]
-        out = np.empty(len(x))
-        for a in range(0, len(x), campaign.batch):
-            specs = [TrialSpec(index=s.noise_trial, root_seed=campaign.seed, params=p) for p in params[a:a + campaign.batch]]
-            results = _run(fn, campaign, specs)
-            for j, res in enumerate(results):
-                m = margins_of(res.metrics, campaign.requirements)
-                f = min_margin(m, None if s.requirement is None else (s.requirement,))
-                out[a + j] = f
-                xs[count], fs[count], cases[count] = x[a + j], f, {"params": params[a + j], "margins": m}
-                count += 1
+        out = np.ones(len(x))
+        marg = [{} for _ in x]
+        # A point of the box that gives no rigid body (e.g. inertias violating the triangle inequality)
+        # is not simulated: it keeps the largest margin, +1, so the search moves away from it.
+        good = [i for i, p in enumerate(params) if _valid_vehicle(base, p)]
+        invalid += len(x) - len(good)
+        for a in range(0, len(good), campaign.batch):
+            idx = good[a:a + campaign.batch]
+            specs = [TrialSpec(index=s.noise_trial, root_seed=campaign.seed, params=params[i]) for i in idx]
+            for i, res in zip(idx, _run(fn, campaign, specs)):
+                marg[i] = margins_of(res.metrics, campaign.requirements)
+                out[i] = min_margin(marg[i], None if s.requirement is None else (s.requirement,))
+        for i in range(len(x)):
+            xs[count], fs[count], cases[count] = x[i], out[i], {"params": params[i], "margins": marg[i]}
+            count += 1
         return out
 
     def callback(intermediate_result):
@@ -195,7 +206,15 @@ def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = 
             chosen.append(int(i))
     return FalsifyResult(worst=worst, counterexamples=tuple(make(i) for i in chosen), evaluations=count,
                          budget=s.budget, generations=len(history), dims=tuple(dm.key for dm in dims),
-                         history=np.array(history))
+                         history=np.array(history), invalid=invalid)
+
+
+def _valid_vehicle(vehicle, params) -> bool:
+    try:
+        apply_parameters(vehicle, params)
+    except VehicleError:
+        return False
+    return True
 
 
 def _with_falsify(campaign, settings):

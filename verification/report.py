@@ -170,7 +170,8 @@ def summary_json(s: Summary) -> dict:
     }
     if s.falsification is not None:
         fr = s.falsification
-        out["falsification"] = {"evaluations": fr.evaluations, "budget": fr.budget, "generations": fr.generations,
+        out["falsification"] = {"evaluations": fr.evaluations, "invalid_points": fr.invalid,
+                                "budget": fr.budget, "generations": fr.generations,
                                 "dims": list(fr.dims), "worst_margin": fr.worst.min_margin,
                                 "worst": _cx_json(fr.worst),
                                 "counterexamples": len(fr.counterexamples)}
@@ -411,7 +412,9 @@ def _blocks(s: Summary):
     else:
         w = fr.worst
         b.append(("p", f"Differential evolution over {len(fr.dims)} dimensions ({', '.join(fr.dims)}), "
-                       f"{fr.evaluations} simulations of a budget of {fr.budget}, {fr.generations} generations. "
+                       f"{fr.evaluations} search points of a budget of {fr.budget}"
+                       f"{f' ({fr.invalid} gave no valid vehicle and were not simulated)' if fr.invalid else ''}, "
+                       f"{fr.generations} generations. "
                        f"Smallest margin found: **{w.min_margin:.4g}** "
                        f"({'a counterexample' if w.violates else 'no violation found'}); "
                        f"{len(fr.counterexamples)} distinct counterexample(s) stored as JSON."))

@@ -59,7 +59,7 @@ def run_trials(campaign: Campaign, specs: list[TrialSpec], *, supervisor: Superv
     n = len(specs)
     params, rngs, vehicles, knobs = [], [], [], []
     for spec in specs:
-        p, rng = draw_trial(campaign, spec, nominal)
+        p, rng = draw_trial(campaign, spec, nominal, base)
         veh, kn = apply_parameters(base, p)
         params.append(p)
         rngs.append(rng)
