@@ -160,6 +160,7 @@ def test_unknown_supervisor_setting_is_bad_input(tmp_path):
 def test_reference_passes_the_quick_campaign(tmp_path):
     r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", "--quick", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=3600)
+    assert (tmp_path / "summary.json").exists(), (r.returncode, r.stderr[-2000:])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert r.returncode == 0, (summary["requirements"], summary["failing_seeds"])
     assert summary["trials"] >= 60 and summary["failures"] == 0
@@ -169,5 +170,6 @@ def test_reference_passes_the_quick_campaign(tmp_path):
 def test_reference_passes_a_1000_trial_default_campaign(tmp_path):
     r = subprocess.run([sys.executable, "-m", "verification.cli", "verify", "default", "--trials", "1000",
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=6 * 3600)
+    assert (tmp_path / "summary.json").exists(), (r.returncode, r.stderr[-2000:])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert r.returncode == 0, (summary["requirements"], summary["failing_seeds"])
