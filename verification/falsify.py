@@ -110,7 +110,7 @@ class Counterexample:
 class FalsifyResult(NamedTuple):
     worst: Counterexample               #: the smallest margin found (a counterexample if violates)
     counterexamples: tuple[Counterexample, ...]   #: distinct violating cases, worst first (≤ keep)
-    evaluations: int                    #: simulations run
+    evaluations: int                    #: search points evaluated (simulated, plus the `invalid` ones)
     budget: int
     generations: int
     dims: tuple[str, ...]
