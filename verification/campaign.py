@@ -645,18 +645,25 @@ def draw_trial(campaign: Campaign, spec: TrialSpec, nominal: Mapping[str, float]
         params.update(explicit)
         if vehicle is None:
             return params, rng
-        try:
-            apply_parameters(vehicle, params)
+        why = vehicle_error(vehicle, params)
+        if why is None:
             break
-        except VehicleError as exc:
-            redraws += 1
-            drawn = set(campaign.distributions) - set(explicit)
-            if redraws > MAX_REDRAWS or not drawn:
-                raise ImpossibleTrialError(f"{campaign.source}: trial {spec.index}: no physically valid vehicle "
-                                           f"after {redraws} draw(s): {exc}") from None
+        redraws += 1
+        if redraws > MAX_REDRAWS or not set(campaign.distributions) - set(explicit):
+            raise ImpossibleTrialError(f"{campaign.source}: trial {spec.index}: no physically valid vehicle "
+                                       f"after {redraws} draw(s): {why}")
     if redraws:
         params[REDRAWS_KEY] = float(redraws)
     return params, rng
+
+
+def vehicle_error(vehicle: Vehicle, params: Mapping[str, float]) -> str | None:
+    """Why ``params`` give no valid vehicle (the VehicleError's message), or None when they do."""
+    try:
+        apply_parameters(vehicle, params)
+    except VehicleError as exc:
+        return str(exc)
+    return None
 
 
 def apply_parameters(vehicle: Vehicle, params: Mapping[str, float]) -> tuple[Vehicle, dict[str, float]]:

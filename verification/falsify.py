@@ -38,9 +38,8 @@ import numpy as np
 from scipy.optimize import differential_evolution
 
 from plants.checks import InputError
-from plants.vehicle import VehicleError, load_vehicle
-from .campaign import (Campaign, FalsifySettings, Fixed, TrialSpec, apply_parameters, fingerprint,
-                       nominal_parameters)
+from plants.vehicle import load_vehicle
+from .campaign import Campaign, FalsifySettings, Fixed, TrialSpec, fingerprint, nominal_parameters, vehicle_error
 from .requirements import margins as margins_of, min_margin
 from .runner import resolve_trial_fn, trial_fn_name
 
@@ -148,17 +147,16 @@ def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = 
     base = load_vehicle(campaign.vehicle)
 
     def objective(xt):
-        nonlocal count
+        nonlocal count, invalid
         x = np.atleast_2d(np.asarray(xt).T)          # (S, d)
         if count + len(x) > s.budget:
             raise RuntimeError("falsifier exceeded its budget (scipy called more often than planned)")
-        nonlocal invalid
         params = [_params(campaign, dims, xi, nominal) for xi in x]
         out = np.ones(len(x))
         marg = [{} for _ in x]
         # A point of the box that gives no rigid body (e.g. inertias violating the triangle inequality)
         # is not simulated: it keeps the largest margin, +1, so the search moves away from it.
-        good = [i for i, p in enumerate(params) if _valid_vehicle(base, p)]
+        good = [i for i, p in enumerate(params) if vehicle_error(base, p) is None]
         invalid += len(x) - len(good)
         for a in range(0, len(good), campaign.batch):
             idx = good[a:a + campaign.batch]
@@ -208,13 +206,6 @@ def falsify(campaign: Campaign, trial_fn, *, settings: FalsifySettings | None = 
                          budget=s.budget, generations=len(history), dims=tuple(dm.key for dm in dims),
                          history=np.array(history), invalid=invalid)
 
-
-def _valid_vehicle(vehicle, params) -> bool:
-    try:
-        apply_parameters(vehicle, params)
-    except VehicleError:
-        return False
-    return True
 
 
 def _with_falsify(campaign, settings):
