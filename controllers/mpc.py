@@ -88,6 +88,7 @@ class Formulation(enum.Enum):
     """How the finite-horizon problem is posed to OSQP (see the module docstring)."""
     SPARSE = "sparse"
     CONDENSED = "condensed"
+    PRESTABILISED = "prestabilised"
 
 
 class WarmStart(enum.Enum):
@@ -121,7 +122,15 @@ DEFAULT_OSQP_SETTINGS: dict = {
     "max_iter": 100, "check_termination": 1, "adaptive_rho": 0, "polishing": False,
     "warm_starting": True, "scaling": 10, "time_limit": 1e10,
 }
-_FORMULATION_OSQP = {"condensed": {}, "sparse": {"rho": 10.0}}
+_FORMULATION_OSQP = {"condensed": {}, "sparse": {"rho": 10.0},
+                     "prestabilised": {"rho": 0.4, "check_dualgap": False, "max_iter": 200}}
+
+
+def default_warm_start(formulation: "Formulation") -> "WarmStart":
+    """SHIFTED for the sparse and condensed QPs; PREVIOUS for the pre-stabilised one, whose
+    blocked c does not shift by a stage (measured: the same iteration counts as SHIFTED, and no
+    per-step shift and warm-start call)."""
+    return WarmStart.PREVIOUS if formulation is Formulation.PRESTABILISED else WarmStart.SHIFTED
 
 
 def default_osqp_settings(formulation: "Formulation") -> dict:
@@ -388,10 +397,14 @@ class _Triplets:
     def __init__(self):
         self.r, self.c, self.v = [], [], []
 
-    def block(self, r0, c0, M, *, keep_zeros=True, upper=False):
+    def block(self, r0, c0, M, *, keep_zeros=True, upper=False, pattern=None):
+        """``pattern``: a boolean array of M's shape, the structural non-zeros (kept whatever their value)."""
         M = np.atleast_2d(np.asarray(M, float))
         ii, jj = np.indices(M.shape)
-        mask = np.ones(M.shape, bool) if keep_zeros else (M != 0)
+        if pattern is not None:
+            mask = np.asarray(pattern, bool).copy()
+        else:
+            mask = np.ones(M.shape, bool) if keep_zeros else (M != 0)
         if upper:
             mask &= (ii + r0) <= (jj + c0)
         self.r.append((ii[mask] + r0).ravel())
@@ -446,6 +459,15 @@ class MpcQp:
     eq_rows: np.ndarray           #: rows with l = u (dynamics), for information
     constraint_stride: int = 1    #: the state constraints are at ``stages`` only
     stages: np.ndarray | None = None  #: predicted steps k (1..N) with state constraints
+    #: (nu, nx) or None: the first move is ũ_0 = z[u0_index : u0_index + nu] − u0_feedback x̃_0
+    #: (PRESTABILISED: ũ_0 = −K x̃_0 + c_0); None for the other formulations (ũ_0 is a variable)
+    u0_feedback: np.ndarray | None = None
+    move_blocks: tuple = ()       #: PRESTABILISED: lengths (steps) of the blocks of c, summing to N
+
+    def first_move(self, z, dx) -> np.ndarray:
+        """ũ_0 from the QP solution z and the measured deviation x̃_0."""
+        u = z[self.u0_index:self.u0_index + self.model.nu]
+        return u if self.u0_feedback is None else u - self.u0_feedback @ dx
 
     @property
     def n(self) -> int:
@@ -481,15 +503,41 @@ def constrained_stages(horizon: int, stride: int) -> np.ndarray:
     return k[(k == 1) | (k % stride == 0) | (k == horizon)]
 
 
+def default_move_blocks(horizon: int) -> tuple[int, ...]:
+    """Block lengths 1, 2, 4, 8, … (steps), the last one taking what is left of the horizon:
+    (1, 2, 4, 8, 15) for N = 30.  Fine where the first moves matter, coarse at the end."""
+    blocks, k, n = [], 1, int(horizon)
+    while n > 0:
+        b = k if n - k >= k else n
+        blocks.append(b)
+        n -= b
+        k *= 2
+    return tuple(blocks)
+
+
+def _check_blocks(blocks, horizon: int) -> tuple[int, ...]:
+    if blocks is None:
+        return default_move_blocks(horizon)
+    if (not isinstance(blocks, (tuple, list)) or not blocks
+            or any(isinstance(b, bool) or not isinstance(b, (int, np.integer)) or b < 1 for b in blocks)):
+        raise MpcError(f"move_blocks = {blocks!r}: must be a non-empty list of integers >= 1 (steps)")
+    if sum(blocks) != horizon:
+        raise MpcError(f"move_blocks = {list(blocks)!r}: must sum to the horizon {horizon} (steps), got {sum(blocks)}")
+    return tuple(int(b) for b in blocks)
+
+
 def design_mpc(model: DiscreteLinearModel, constraints: MpcConstraints, *, Q, R, horizon: int,
                soft_penalty: float = 1e4, formulation: Formulation = Formulation.SPARSE,
-               constraint_stride: int = 1) -> MpcQp:
+               constraint_stride: int = 1, move_blocks=None) -> MpcQp:
     """Build the MPC's QP (see the module docstring); terminal cost from the DARE.
 
     ``constraint_stride``: the state constraints (hard wheel speeds, soft tilt) are imposed at the
     predicted steps :func:`constrained_stages` only (the torque limits at every step).  A stride
     s > 1 removes rows — in the condensed QP those rows are dense, so this is what sets the cost of
     an iteration — at the price of checking the smooth predicted speeds every s T instead of every T.
+
+    ``move_blocks`` (PRESTABILISED only; default :func:`default_move_blocks`): lengths of the blocks
+    over which the perturbation c_k is held constant.
     """
     if not isinstance(model, DiscreteLinearModel):
         raise MpcError(f"model: expected a DiscreteLinearModel, got {type(model).__name__}")
@@ -506,12 +554,19 @@ def design_mpc(model: DiscreteLinearModel, constraints: MpcConstraints, *, Q, R,
         raise MpcError(f"constraint_stride = {constraint_stride!r}: must be an integer >= 1 (steps)")
     Qs, Rs = _stage_weights(model, Q, R)
     term = dlqr_terminal(model.A, model.B, Qs, Rs)
-    build = _build_sparse if formulation is Formulation.SPARSE else _build_condensed
     stages = constrained_stages(int(horizon), int(constraint_stride))
-    parts = build(model, constraints, Qs, Rs, term.P, int(horizon), float(soft_penalty), stages)
+    args = (model, constraints, Qs, Rs, term.P, int(horizon), float(soft_penalty), stages)
+    blocks = ()
+    if formulation is Formulation.SPARSE:
+        parts = _build_sparse(*args)
+    elif formulation is Formulation.CONDENSED:
+        parts = _build_condensed(*args)
+    else:
+        blocks = _check_blocks(move_blocks, int(horizon))
+        parts = _build_prestabilised(*args, K=term.K, blocks=blocks)
     return MpcQp(model=model, constraints=constraints, Q=Qs, R=Rs, horizon=int(horizon),
                  soft_penalty=float(soft_penalty), formulation=formulation, K=term.K, P_terminal=term.P,
-                 constraint_stride=int(constraint_stride), stages=stages, **parts)
+                 constraint_stride=int(constraint_stride), stages=stages, move_blocks=blocks, **parts)
 
 
 def _common_rows(cons, model, N):
@@ -652,6 +707,89 @@ def _build_condensed(model, cons, Q, R, PN, N, rho, stages):
                 u0_index=0, eq_rows=np.zeros(0, int))
 
 
+def prestabilised_input_steps(horizon: int, stages: np.ndarray) -> np.ndarray:
+    """Steps k (0..N−1) whose input limits are rows of the PRESTABILISED QP: k = 0 (the move that
+    is applied) and the constrained steps 𝒦 below N.  There ũ_k = −K x̃_k + c_k is a general
+    (dense) row, so, like the state rows, it is sampled at the constraint stride (measured: an
+    iteration costs about half as much as with all N steps, README "MPC")."""
+    stages = np.asarray(stages, int)
+    return np.unique(np.concatenate([[0], stages[stages < horizon]]))
+
+
+def _build_prestabilised(model, cons, Q, R, PN, N, rho, stages, *, K, blocks):
+    """The closed-loop ("pre-stabilised") paradigm with move blocking (module docstring).
+
+    ũ_k = −K x̃_k + c_k, so x̃_{k+1} = A_K x̃_k + B c_k with A_K = A − B K, and
+    X̃ = Φ_K x̃_0 + Γ_K C,  Ũ = Ψ x̃_0 + Λ C,  C = T c̄ (T: the blocking, c_k = c̄_{b(k)}),
+    with Ψ's block k = −K A_K^k and Λ's block (k, j) = I (j = k), −K A_K^{k−1−j} B (j < k), 0 (j > k).
+    """
+    nx, nu, nb, ns = model.nx, model.nu, cons.n_bound, cons.n_soft
+    AK = model.A - model.B @ K
+    PhiK, GamK = prediction_matrices(AK, model.B, N)
+    # Ψ: ũ_k's response to x̃_0;  Λ: to C
+    X0 = np.vstack([np.eye(nx), PhiK[:(N - 1) * nx]])                     # x̃_0..x̃_{N−1} from x̃_0
+    Psi = -np.kron(np.eye(N), K) @ X0
+    G0 = np.vstack([np.zeros((nx, N * nu)), GamK[:(N - 1) * nx]])          # x̃_0..x̃_{N−1} from C
+    Lam = np.eye(N * nu) - np.kron(np.eye(N), K) @ G0
+    nc = len(blocks)
+    start = np.concatenate(([0], np.cumsum(blocks)[:-1]))                  # first step of every block
+    T0 = np.zeros((N, nc))
+    for j, (a, b) in enumerate(zip(start, blocks)):
+        T0[a:a + b, j] = 1.0
+    T = np.kron(T0, np.eye(nu))
+    Qbar = scipy.linalg.block_diag(*([Q] * (N - 1) + [PN]))
+    Rbar = scipy.linalg.block_diag(*([R] * N))
+    nC, nE = nc * nu, ns
+    n = nC + nE
+    GT, LT = GamK @ T, Lam @ T
+    # H = Tᵀ(Γ_KᵀQ̄Γ_K + ΛᵀR̄Λ)T ;  q_c = Tᵀ(Γ_KᵀQ̄Φ_K + ΛᵀR̄Ψ) x̃_0 − TᵀΓ_KᵀQ̄ r̄
+    # (with the DARE's P_N and K, Γ_KᵀQ̄Φ_K + ΛᵀR̄Ψ = 0: the unconstrained optimum is c = 0, ũ = −K x̃)
+    H = GT.T @ Qbar @ GT + LT.T @ Rbar @ LT
+    H = 0.5 * (H + H.T)
+    Pt = _Triplets()
+    Pt.block(0, 0, H, upper=True)
+    if ns:
+        Pt.block(nC, nC, rho * np.diag(cons.soft_weight), keep_zeros=False, upper=True)
+    P = Pt.csc((n, n))
+    Gq = GT.T @ Qbar @ PhiK + LT.T @ Rbar @ Psi
+    Hq = sp.vstack([sp.csr_matrix(-GT.T @ Qbar), sp.csr_matrix((nE, N * nx))], format="csr")
+
+    # Structural pattern (by stage and block, not by value, so a new operating point keeps it):
+    # ũ_k depends on the blocks that start at or before k, x̃_k (k ≥ 1) on those that start before k.
+    ku = prestabilised_input_steps(N, stages)
+    u_pat = np.kron(start[None, :] <= np.arange(N)[:, None], np.ones((nu, nu), bool))
+    du_lo, du_hi, dw_lo, dw_hi, ds_lo, ds_hi = _common_rows(cons, model, N)
+    At = _Triplets()
+    lo, hi, Gl = [], [], []
+    # du_lo − Ψ x̃_0 ≤ Λ T c̄ ≤ du_hi − Ψ x̃_0   at the steps k ∈ ku
+    ur = (ku[:, None] * nu + np.arange(nu)[None, :]).ravel()
+    At.block(0, 0, LT[ur], pattern=u_pat[ur])
+    lo.append(np.tile(du_lo, len(ku))); hi.append(np.tile(du_hi, len(ku))); Gl.append(-Psi[ur])
+    row = len(ku) * nu
+    S = len(stages)
+    sel = (stages - 1)[:, None] * nx + np.arange(nx)[None, :]
+    x_pat = start[None, :] < stages[:, None]                               # (S, nc)
+    if nb:
+        Cb = scipy.linalg.block_diag(*([cons.C_bound] * S))
+        # w_lo − C̄ Φ_K x̃_0 ≤ C̄ Γ_K T c̄ ≤ w_hi − C̄ Φ_K x̃_0
+        At.block(row, 0, Cb @ GT[sel.ravel()], pattern=np.kron(x_pat, np.ones((nb, nu), bool)))
+        lo.append(np.tile(dw_lo, S)); hi.append(np.tile(dw_hi, S)); Gl.append(-Cb @ PhiK[sel.ravel()])
+        row += S * nb
+    if ns:
+        Cs = scipy.linalg.block_diag(*([cons.C_soft] * S))
+        # s_lo − C̄_s Φ_K x̃_0 ≤ C̄_s Γ_K T c̄ − E ≤ s_hi − C̄_s Φ_K x̃_0
+        At.block(row, 0, Cs @ GT[sel.ravel()], pattern=np.kron(x_pat, np.ones((ns, nu), bool)))
+        At.block(row, nC, -np.tile(np.eye(ns), (S, 1)), keep_zeros=False)
+        lo.append(np.tile(ds_lo, S)); hi.append(np.tile(ds_hi, S)); Gl.append(-Cs @ PhiK[sel.ravel()])
+        row += S * ns
+    Aqp = At.csc((row, n))
+    Gl = np.vstack(Gl)
+    rows = np.arange(row)                                                  # every row moves with x̃_0
+    return dict(P=P, A=Aqp, q0=np.zeros(n), l0=np.concatenate(lo), u0=np.concatenate(hi),
+                q_rows=np.arange(nC), Gq=Gq, Hq=Hq, b_rows=rows, Gl=Gl, Gu=Gl.copy(),
+                u0_index=0, eq_rows=np.zeros(0, int), u0_feedback=K.copy())
+
+
 def _reference_stack(qp: MpcQp, x_ref) -> np.ndarray | None:
     """r̄ (N nx,) in deviations from an absolute reference of shape (nx,) or (N, nx); None → none."""
     if x_ref is None:
@@ -699,6 +837,8 @@ def lqr_warm_start(qp: MpcQp, x) -> np.ndarray:
     E = np.zeros(ns)
     if qp.formulation is Formulation.SPARSE:
         return np.concatenate([X.ravel(), U.ravel(), E])
+    if qp.formulation is Formulation.PRESTABILISED:
+        return np.zeros(qp.n)            # c = 0 is the LQR rollout
     return np.concatenate([U.ravel(), E])
 
 
@@ -712,6 +852,12 @@ def _stage_blocks(qp: MpcQp):
     if qp.formulation is Formulation.SPARSE:
         zb = [(0, nx), (N * nx, nu)]
         yb = [(0, nx), (N * nx, nu)] + ([(N * (nx + nu), nb), (N * (nx + nu) + S * nb, ns)] if S == N else [])
+    elif qp.formulation is Formulation.PRESTABILISED:
+        # c̄ is kept as it is (a block holds c over several steps, so it does not shift by a stage);
+        # the input rows are per step and shift
+        zb = []
+        n_in = qp.m - S * (nb + ns)                      # input rows (every step, or a subset)
+        yb = ([(0, nu)] if n_in == N * nu else []) + ([(n_in, nb), (n_in + S * nb, ns)] if S == N else [])
     else:
         zb = [(0, nu)]
         yb = [(0, nu)] + ([(N * nu, nb), (N * nu + S * nb, ns)] if S == N else [])
@@ -783,8 +929,11 @@ class MpcSettings:
     soft_penalty: float = 1e4                          #: cost per rad² of tilt-bound violation
     wheel_speed_fraction: float = 0.95                 #: hard wheel-speed bound, fraction of motors.wheel.speed_limit
     constraint_stride: int = 3                         #: steps between predicted state constraints (design_mpc); measured
-    formulation: Formulation = Formulation.CONDENSED    #: chosen by measurement (README "MPC")
-    warm_start: WarmStart = WarmStart.SHIFTED          #: chosen by measurement (README "MPC")
+    formulation: Formulation = Formulation.PRESTABILISED  #: chosen by measurement (README "MPC")
+    #: PRESTABILISED: block lengths of c (steps, summing to horizon); None = default_move_blocks(horizon)
+    move_blocks: tuple[int, ...] | None = None
+    #: None: the formulation's default (:func:`default_warm_start`), chosen by measurement (README "MPC")
+    warm_start: WarmStart | None = None
     accept_inaccurate: bool = False                    #: use OSQP_SOLVED_INACCURATE solutions
     osqp: Mapping = field(default_factory=dict)        #: OSQP settings over DEFAULT_OSQP_SETTINGS
     source: str = "<memory>"
@@ -812,6 +961,16 @@ class MpcSettings:
             _fail(src, "mpc.wheel_speed_fraction", self.wheel_speed_fraction, "must be <= 1")
         if not isinstance(self.formulation, Formulation):
             _fail(src, "mpc.formulation", self.formulation, "must be a Formulation")
+        if self.move_blocks is not None:
+            b = self.move_blocks
+            if (not isinstance(b, (list, tuple)) or not b
+                    or any(isinstance(x, bool) or not isinstance(x, int) or x < 1 for x in b)):
+                _fail(src, "mpc.move_blocks", b, "must be a non-empty list of integers >= 1 (steps)")
+            if sum(b) != self.horizon:
+                _fail(src, "mpc.move_blocks", list(b), f"must sum to mpc.horizon = {self.horizon} (steps)")
+            object.__setattr__(self, "move_blocks", tuple(b))
+        if self.warm_start is None and isinstance(self.formulation, Formulation):
+            object.__setattr__(self, "warm_start", default_warm_start(self.formulation))
         if not isinstance(self.warm_start, WarmStart):
             _fail(src, "mpc.warm_start", self.warm_start, "must be a WarmStart")
         if not isinstance(self.accept_inaccurate, bool):
@@ -850,7 +1009,7 @@ class MpcSettings:
             _fail(src, "mpc", table, "must be a table")
         known = {"horizon", "Q", "R", "bryson_state_max", "bryson_input_max", "soft_tilt_deg",
                  "soft_penalty", "wheel_speed_fraction", "constraint_stride", "formulation", "warm_start",
-                 "accept_inaccurate", "osqp"}
+                 "accept_inaccurate", "osqp", "move_blocks"}
         for k in table:
             if k not in known:
                 _fail(src, f"mpc.{k}", table[k], f"unknown key (expected one of {', '.join(sorted(known))})")
@@ -876,7 +1035,7 @@ class MpcSettings:
                 _fail(src, "mpc.warm_start", v, f"must be one of {', '.join(sorted(names))}")
             kw["warm_start"] = names[v]
         for name in ("horizon", "bryson_state_max", "bryson_input_max", "soft_tilt_deg", "soft_penalty",
-                     "wheel_speed_fraction", "constraint_stride", "accept_inaccurate", "osqp"):
+                     "wheel_speed_fraction", "constraint_stride", "accept_inaccurate", "osqp", "move_blocks"):
             if name in table:
                 kw[name] = table[name]
         return cls(source=src, **kw)
@@ -978,18 +1137,27 @@ class _Result:
         self.y = ext.solution.y
 
 
-def _finish(qp: MpcQp, x, res, accepted, *, solve_time=None) -> MpcStep:
+_STATUS = {int(s): s for s in SolverStatus}
+
+
+def _finish(qp: MpcQp, x, res, accepted, *, solve_time=None, u_affine=None) -> MpcStep:
+    """The step's result from a solve.  ``u_affine``: u_eq − F x̃_0 if the caller has it (F =
+    ``qp.u0_feedback``, or 0), so that the first move is u_affine + z[u0_index : u0_index + nu]."""
     c = qp.constraints
-    status = SolverStatus(res.info.status_val)
+    info = res.info
+    status = _STATUS.get(info.status_val) or SolverStatus(info.status_val)
     z = res.x
-    ok = status in accepted and z is not None and np.all(np.isfinite(z))
-    it, t = int(res.info.iter), float(res.info.run_time if solve_time is None else solve_time)
+    # z.sum(): one reduction instead of isfinite + all (a NaN or an inf makes the sum non-finite)
+    ok = status in accepted and z is not None and math.isfinite(z.sum())
+    it, t = int(info.iter), float(info.run_time if solve_time is None else solve_time)
     if ok:
-        i0 = qp.u0_index
-        u_mpc = qp.model.u_eq + z[i0:i0 + qp.model.nu]
+        if u_affine is None:
+            u_mpc = qp.model.u_eq + qp.first_move(z, x - qp.model.x_eq)
+        else:
+            u_mpc = u_affine + z[qp.u0_index:qp.u0_index + qp.model.nu]
         u = np.minimum(np.maximum(u_mpc, c.u_min), c.u_max)
         return MpcStep(u=u, status=status, fallback=False, iterations=it, solve_time=t,
-                       objective=float(res.info.obj_val), clip=float(np.max(np.abs(u - u_mpc))), z=z, y=res.y)
+                       objective=float(info.obj_val), clip=float(abs(u - u_mpc).max()), z=z, y=res.y)
     u = saturated_lqr(x, qp.K, qp.model.x_eq, qp.model.u_eq, c.u_min, c.u_max)
     return MpcStep(u=u, status=status, fallback=True, iterations=it, solve_time=t,
                    objective=math.nan, clip=0.0, z=None, y=None)
@@ -1018,9 +1186,11 @@ class LinearMpc:
     """
 
     def __init__(self, qp: MpcQp, *, osqp_settings: Mapping | None = None, accept_inaccurate: bool = False,
-                 warm_start: WarmStart = WarmStart.SHIFTED):
+                 warm_start: WarmStart | None = None):
         if not isinstance(qp, MpcQp):
             raise MpcError(f"qp: expected an MpcQp (from design_mpc), got {type(qp).__name__}")
+        if warm_start is None:
+            warm_start = default_warm_start(qp.formulation)
         if not isinstance(warm_start, WarmStart):
             raise MpcError(f"warm_start = {warm_start!r}: expected a WarmStart")
         self.warm_start = warm_start
@@ -1035,24 +1205,35 @@ class LinearMpc:
         q, l, u = qp_vectors(qp, qp.model.x_eq)
         self._solver = _osqp_setup(qp, q, l, u, self._settings)
         self._ext = self._solver._solver
-        self._q = q
-        self._has_ref = False
         self._index(qp)
-        self._l = self._l0.copy()
-        self._u = self._u0.copy()
         self.reset()
 
     def _index(self, qp: MpcQp):
-        """Per-QP constants of the step: bounds within ±OSQP_INFTY, and slices for contiguous rows."""
-        self._l0 = np.clip(qp.l0, -_INFTY, _INFTY)
-        self._u0 = np.clip(qp.u0, -_INFTY, _INFTY)
-        self._b_rows = _as_slice(qp.b_rows)
-        self._l0b = self._l0[self._b_rows].copy()
-        self._u0b = self._u0[self._b_rows].copy()
-        self._g_same = bool(np.array_equal(qp.Gl, qp.Gu))     # one matvec for both bounds
-        self._q_rows = _as_slice(qp.q_rows)
-        self._q_moves = bool(qp.q_rows.size)
+        """Per-QP constants of the step: the whole measurement-to-QP map as one affine map.
+
+        v = c₀ + G x̃_0 with v = [l; u; q; a]: the bounds (within ±OSQP_INFTY), the linear cost and
+        a = u_eq − F x̃_0, the first move's part that does not come from z (F = ``u0_feedback``, or 0).
+        One matvec per step instead of one per block (each numpy call costs ~0.5-1 µs here).
+        """
+        n, m, nx, nu = qp.n, qp.m, qp.model.nx, qp.model.nu
+        c0 = np.concatenate([np.clip(qp.l0, -_INFTY, _INFTY), np.clip(qp.u0, -_INFTY, _INFTY), qp.q0, qp.model.u_eq])
+        G = np.zeros((2 * m + n + nu, nx))
+        G[qp.b_rows] = qp.Gl
+        G[m + qp.b_rows] = qp.Gu
+        G[2 * m + qp.q_rows] = qp.Gq
+        if qp.u0_feedback is not None:
+            G[2 * m + n:] = -qp.u0_feedback
+        self._c0, self._G = c0, G
+        # rows whose bound is at ±OSQP_INFTY need the clip after adding G x̃_0 (none in the balance MPC)
+        self._needs_clip = bool(np.any(np.abs(c0[:2 * m]) >= _INFTY))
+        self._v = c0.copy()
+        self._lv, self._uv = self._v[:m], self._v[m:2 * m]
+        self._qv, self._av = self._v[2 * m:2 * m + n], self._v[2 * m + n:]
         self._y0 = np.zeros(qp.m)
+        self._x_shape = (nx,)
+        # Hq [I; I; …; I]: a constant reference over the horizon in one dense matvec
+        self._Hr = np.asarray(qp.Hq @ np.tile(np.eye(nx), (qp.horizon, 1)))
+        self._z_ident = bool(np.array_equal(self._z_perm, np.arange(n)))
 
     # -- construction from a design file --------------------------------------------------
     @classmethod
@@ -1070,7 +1251,8 @@ class LinearMpc:
         umax = np.minimum(np.abs(cons.u_min - model.u_eq), np.abs(cons.u_max - model.u_eq))
         Q, R = settings.weights(model.nx, model.nu, input_max=umax)
         qp = design_mpc(model, cons, Q=Q, R=R, horizon=settings.horizon, soft_penalty=settings.soft_penalty,
-                        formulation=settings.formulation, constraint_stride=settings.constraint_stride)
+                        formulation=settings.formulation, constraint_stride=settings.constraint_stride,
+                        move_blocks=settings.move_blocks)
         return cls(qp, osqp_settings=settings.osqp_settings(), accept_inaccurate=settings.accept_inaccurate,
                    warm_start=settings.warm_start)
 
@@ -1091,7 +1273,8 @@ class LinearMpc:
         n_delay = model.nx - len(BALANCE_NAMES) if model.state_names[:len(BALANCE_NAMES)] == BALANCE_NAMES else 0
         Q, R = settings.weights(model.nx, model.nu, input_max=umax, n_unweighted=n_delay)
         qp = design_mpc(model, cons, Q=Q, R=R, horizon=settings.horizon, soft_penalty=settings.soft_penalty,
-                        formulation=settings.formulation, constraint_stride=settings.constraint_stride)
+                        formulation=settings.formulation, constraint_stride=settings.constraint_stride,
+                        move_blocks=settings.move_blocks)
         return cls(qp, osqp_settings=settings.osqp_settings(), accept_inaccurate=settings.accept_inaccurate,
                    warm_start=settings.warm_start)
 
@@ -1128,29 +1311,29 @@ class LinearMpc:
         """One control step at the measured state x (absolute); x_ref optional (nx,) or (N, nx)."""
         qp = self.qp
         x = np.asarray(x, dtype=float)
-        if x.shape != (qp.model.nx,):
+        if x.shape != self._x_shape:
             raise MpcError(f"x: expected shape ({qp.model.nx},), got {x.shape}")
-        if not np.all(np.isfinite(x)):
-            raise MpcError("x: contains NaN or inf")
         dx = x - qp.model.x_eq
-        l, u = self._l, self._u
-        bs = self._b_rows
-        # l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0 (only the rows that depend on x̃_0), within ±OSQP_INFTY
-        # (np.maximum/np.minimum: np.clip costs ~10x more per call on these short vectors)
-        g = qp.Gl @ dx
-        l[bs] = np.maximum(self._l0b + g, -_INFTY)
-        u[bs] = np.minimum(self._u0b + (g if self._g_same else qp.Gu @ dx), _INFTY)
-        q = None
-        if self._q_moves or x_ref is not None or self._has_ref:
-            q = self._q
-            q[:] = qp.q0
-            # q = q0 + Gq x̃_0 + Hq r̄
-            if self._q_moves:
-                q[self._q_rows] += qp.Gq @ dx
-            r = _reference_stack(qp, x_ref)
-            if r is not None:
-                q += qp.Hq @ r
-            self._has_ref = r is not None
+        # one reduction instead of isfinite + all: a NaN or an inf anywhere makes the sum non-finite
+        if not math.isfinite(dx.sum()) and not np.all(np.isfinite(x)):
+            raise MpcError("x: contains NaN or inf")
+        v = self._v
+        # [l; u; q; a] = c₀ + G x̃_0:  l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0,  q = q0 + Gq x̃_0,  a = u_eq − F x̃_0
+        np.add(self._c0, self._G @ dx, out=v)
+        if self._needs_clip:
+            np.maximum(self._lv, -_INFTY, out=self._lv)
+            np.minimum(self._uv, _INFTY, out=self._uv)
+        if x_ref is not None:
+            # q += Hq r̄
+            if np.shape(x_ref) == self._x_shape:
+                # a constant reference: Hq r̄ = Hr (r − x_eq), Hr = Hq [I; …; I] (dense n × nx)
+                r = np.asarray(x_ref, float)
+                if not math.isfinite(r.sum()):
+                    raise MpcError("x_ref: contains NaN or inf")
+                self._qv += self._Hr @ (r - qp.model.x_eq)
+            else:
+                self._qv += qp.Hq @ _reference_stack(qp, x_ref)
+        l, u, q = self._lv, self._uv, self._qv
         ext = self._ext
         try:
             # OSQP's compiled solver object (what osqp.OSQP.update/solve call): the Python wrapper
@@ -1163,7 +1346,7 @@ class LinearMpc:
         except (osqp.OSQPException, ValueError, TypeError) as exc:
             return self._record(x, None, f"OSQP update failed: {exc!r}")
         ext.solve()
-        out = self._record(x, _Result(ext), None)
+        out = self._record(x, _Result(ext), None, self._av)
         if not out.fallback and self.warm_start is WarmStart.SHIFTED:
             self._shift(out.z, out.y)
         return out
@@ -1171,7 +1354,7 @@ class LinearMpc:
     def _shift(self, z, y):
         """Warm start the next solve from this plan moved one stage on (see :func:`shift_maps`)."""
         qp = self.qp
-        zn = z[self._z_perm]
+        zn = z if self._z_ident else z[self._z_perm]
         yn = y[self._y_perm]
         yn[self._y_last] = 0.0
         m, N = qp.model, qp.horizon
@@ -1184,7 +1367,7 @@ class LinearMpc:
             zn[(N - 1) * nx:N * nx] = m.A @ xN + m.B @ uN
         self._ext.warm_start(zn, yn)
 
-    def _record(self, x, res, error) -> MpcStep:
+    def _record(self, x, res, error, u_affine=None) -> MpcStep:
         qp = self.qp
         self._steps += 1
         if res is None:
@@ -1193,7 +1376,7 @@ class LinearMpc:
                           status=SolverStatus.OSQP_UNSOLVED, fallback=True, iterations=0, solve_time=0.0,
                           objective=math.nan, clip=0.0, z=None, y=None)
         else:
-            out = _finish(qp, x, res, self._accepted)
+            out = _finish(qp, x, res, self._accepted, u_affine=u_affine)
         name = out.status.name
         self._by_status[name] = self._by_status.get(name, 0) + 1
         if out.fallback:
@@ -1232,7 +1415,7 @@ class LinearMpc:
             raise MpcError(f"model: expected nx = {old.model.nx}, nu = {old.model.nu}; got {model.nx}, {model.nu}")
         new = design_mpc(model, old.constraints, Q=old.Q, R=old.R, horizon=old.horizon,
                          soft_penalty=old.soft_penalty, formulation=old.formulation,
-                         constraint_stride=old.constraint_stride)
+                         constraint_stride=old.constraint_stride, move_blocks=old.move_blocks or None)
         for name in ("P", "A"):
             a, b = getattr(old, name), getattr(new, name)
             if not (np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)):
@@ -1242,7 +1425,5 @@ class LinearMpc:
         self._solver.update(Px=new.P.data, Ax=new.A.data)
         self.qp = new
         self._index(new)
-        self._l[:] = self._l0
-        self._u[:] = self._u0
         # the last plan is in deviations from the old point: start the next solve from the LQR rollout
         self._cold_start()

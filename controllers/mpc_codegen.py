@@ -154,6 +154,7 @@ _SOURCE = """\
 #define NQR {nqr}           /* entries of q that move with x0 */
 #define U0_INDEX {u0_index}
 #define SPARSE {sparse}
+#define PRESTAB {prestab}          /* pre-stabilised: u_0 = u_eq + z[U0..] - KF dx (c = 0 is the LQR) */
 #define SHIFTED {shifted}
 #define ACCEPT_INACCURATE {accept_inaccurate}
 #define NYLAST {nylast}
@@ -173,6 +174,15 @@ static void saturated_lqr(const OSQPFloat dx[NX], OSQPFloat u[NU]) {{
     }}
 }}
 
+#if PRESTAB
+/* the unconstrained LQR rollout is c = 0 (and the slack 0) */
+static void lqr_rollout({prefix}state *s, const OSQPFloat dx[NX]) {{
+    int i;
+    (void)dx;
+    for (i = 0; i < NQP; ++i) s->zw[i] = 0;
+    for (i = 0; i < MQP; ++i) s->yw[i] = 0;
+}}
+#else
 /* z of the unconstrained LQR rollout from dx (u_k = -K x_k, x_{{k+1}} = A x_k + B u_k), slack 0 */
 static void lqr_rollout({prefix}state *s, const OSQPFloat dx[NX]) {{
     OSQPFloat xk[NX], xn[NX], uk[NU];
@@ -201,6 +211,7 @@ static void lqr_rollout({prefix}state *s, const OSQPFloat dx[NX]) {{
         for (i = 0; i < NX; ++i) xk[i] = xn[i];
     }}
 }}
+#endif
 
 #if SHIFTED
 /* next warm start = this plan one stage on; the last stage from the LQR (see mpc.shift_maps) */
@@ -292,7 +303,13 @@ static int step_impl({prefix}state *s, const OSQPFloat x[NX], const OSQPFloat *x
     info->status = status;
     info->fallback = !ok;
     if (ok) {{
-        for (i = 0; i < NU; ++i) u[i] = clipf(U_EQ[i] + solver->solution->x[U0_INDEX + i], U_MIN[i], U_MAX[i]);
+        for (i = 0; i < NU; ++i) {{
+            OSQPFloat a = U_EQ[i] + solver->solution->x[U0_INDEX + i];
+#if PRESTAB
+            for (j = 0; j < NX; ++j) a -= KF[i * NX + j] * dx[j];
+#endif
+            u[i] = clipf(a, U_MIN[i], U_MAX[i]);
+        }}
 #if SHIFTED
         shift_plan(s, solver->solution->x, solver->solution->y);
         osqp_warm_start(solver, s->zw, s->yw);
@@ -345,23 +362,32 @@ def export_mpc_c(mpc: LinearMpc, out_dir, *, precision: str = "double", prefix: 
     m = qp.model
     c = qp.constraints
     z_perm, y_perm, y_last = shift_maps(qp)
+    prestab = qp.u0_feedback is not None
+    shifted = mpc.warm_start is WarmStart.SHIFTED
+    # only the arrays the configuration uses (C warns about unused static constants, and -Werror)
     arrays = "".join([
         _c_array("X_EQ", m.x_eq, "OSQPFloat"), _c_array("U_EQ", m.u_eq, "OSQPFloat"),
         _c_array("U_MIN", c.u_min, "OSQPFloat"), _c_array("U_MAX", c.u_max, "OSQPFloat"),
-        _c_array("K", qp.K, "OSQPFloat"), _c_array("AD", m.A, "OSQPFloat"), _c_array("BD", m.B, "OSQPFloat"),
+        _c_array("K", qp.K, "OSQPFloat"),
+        # the LQR rollout (cold start) and the sparse shift propagate the model; the pre-stabilised
+        # rollout is c = 0, and its first move has a feedback part: u_0 = u_eq − K x̃_0 + c_0
+        *([_c_array("KF", qp.u0_feedback, "OSQPFloat")] if prestab else
+          [_c_array("AD", m.A, "OSQPFloat"), _c_array("BD", m.B, "OSQPFloat")]),
         _c_array("Q0", qp.q0, "OSQPFloat"), _c_array("L0", qp.l0, "OSQPFloat"), _c_array("UP0", qp.u0, "OSQPFloat"),
         _c_array("B_ROWS", qp.b_rows, "OSQPInt"), _c_array("GL", qp.Gl, "OSQPFloat"), _c_array("GU", qp.Gu, "OSQPFloat"),
         _c_array("Q_ROWS", qp.q_rows, "OSQPInt"), _c_array("GQ", qp.Gq, "OSQPFloat"),
         # Hr = Hq [I; I; …; I]: a constant reference over the horizon
         _c_array("HR", np.asarray(qp.Hq @ np.tile(np.eye(m.nx), (qp.horizon, 1))), "OSQPFloat"),
-        _c_array("Z_PERM", z_perm, "OSQPInt"), _c_array("Y_PERM", y_perm, "OSQPInt"), _c_array("Y_LAST", y_last, "OSQPInt"),
+        *([_c_array("Z_PERM", z_perm, "OSQPInt"), _c_array("Y_PERM", y_perm, "OSQPInt"),
+           _c_array("Y_LAST", y_last, "OSQPInt")] if shifted else []),
     ])
     P = prefix.upper()
     fmt = dict(prefix=prefix, PREFIX=P, guard=f"{P}MPC_H", nx=m.nx, nu=m.nu, horizon=qp.horizon, n=qp.n, m=qp.m,
                osqp_version=f"OSQP {osqp.__version__}", state_names=", ".join(m.state_names) or f"{m.nx} states",
                input_names=", ".join(m.input_names) or f"{m.nu} inputs", nb=qp.b_rows.size, nqr=qp.q_rows.size,
                u0_index=qp.u0_index, sparse=int(qp.formulation is Formulation.SPARSE),
-               shifted=int(mpc.warm_start is WarmStart.SHIFTED), accept_inaccurate=int(mpc.accept_inaccurate),
+               prestab=int(prestab),
+               shifted=int(shifted), accept_inaccurate=int(mpc.accept_inaccurate),
                nylast=y_last.size, arrays=arrays)
     header = out / f"{prefix}mpc.h"
     source = out / f"{prefix}mpc.c"

@@ -133,7 +133,9 @@ def test_closed_loop_linear_respects_limits(model, form):
             tol = eps["eps_abs"] + eps["eps_rel"] * np.max(np.abs(mpc.qp.A @ st.z))
             assert st.clip <= tol * (1 + 1e-9)
             clips.append(st.clip)
-        saturated += int(np.any(np.isclose(np.abs(st.u), c.u_max, rtol=1e-3)))
+        # constraints active: the unconstrained LQR move would be beyond a torque limit
+        u_lqr = model.u_eq - mpc.K @ (x - model.x_eq)
+        saturated += int(np.any(np.abs(u_lqr) > c.u_max))
         x = step_linear(model, x, st.u)
         w = wheels.C_bound[:2] @ x                        # the two wheel speeds, rad/s
         w_max_seen = max(w_max_seen, float(np.max(np.abs(w) / wheels.w_max[:2])))
