@@ -38,17 +38,17 @@ def report(r) -> list[str]:
                      f"{_us(cpu['median_s']):.1f} / {_us(cpu['p99_s']):.1f} | "
                      f"{_us(v['osqp_run_time']['median_s']):.1f} | {v['iterations_median']:.0f} / {v['iterations_p99']:.0f} / "
                      f"{v['iterations_max']} | {v.get('fallbacks', 0)} |")
-    for key in ("c", "c_float"):
+    for key in ("c", "c_O3", "c_float", "c_condensed"):
         c = r.get(key)
         if c and "wall" in c:
             w = c["wall"]
-            lines.append(f"| OSQP-generated C, condensed ({c['precision']}, {c['opt']}) | | {_us(w['median_s']):.1f} | "
+            lines.append(f"| OSQP-generated C, {c['formulation']} ({c['precision']}, {c['opt']}) | | {_us(w['median_s']):.1f} | "
                          f"{_us(w['p99_s']):.1f} | {_us(w['max_s']):.0f} | {_us(c['cpu']['median_s']):.1f} / "
                          f"{_us(c['cpu']['p99_s']):.1f} | | {c['iterations_median']:.0f} / - / {c['iterations_max']} | "
                          f"{c['fallbacks']} |")
         elif c:
             lines.append(f"C code ({key}) not timed: {c['error']}")
-    lines.append(f"ratio textbook / ours ({r['best']}): median {r['ratio_median']:.2f}x, p99 {r['ratio_p99']:.2f}x "
+    lines.append(f"ratio textbook / ours ({r['best']}, the default): median {r['ratio_median']:.2f}x, p99 {r['ratio_p99']:.2f}x "
                  f"(CPU time p99 {r['ratio_cpu_p99']:.2f}x); "
                  f"goals: median <= {GOAL_MEDIAN_S * 1e6:.0f} µs, p99 <= {GOAL_P99_S * 1e6:.0f} µs (Python), "
                  f"C solve <= {GOAL_C_S * 1e6:.0f} µs")

@@ -362,6 +362,99 @@ def test_settings_defaults_to_bryson_and_new_keys():
         M.MpcSettings.from_dict({"bryson_state_max": list(BRYSON), "warm_start": "hot"}, "d.toml")
 
 
+def test_prestabilised_unblocked_equals_condensed_when_constrained(model):
+    # u_k = −K x̃_k + c_k with one block per step and the input limits at every step is an exact
+    # re-parametrisation of the condensed QP (c ↔ U one-to-one): the same optimum at a state that
+    # saturates the torques; the blocked default differs from it only by the blocking.
+    x = tilted(model, 0.3, 0.5)
+    cond = M.LinearMpc.for_vehicle(VEH, model, M.MpcSettings(horizon=30, bryson_state_max=BRYSON, constraint_stride=1,
+                                                             formulation=M.Formulation.CONDENSED, osqp=TIGHT))
+    pre = M.LinearMpc.for_vehicle(VEH, model, M.MpcSettings(horizon=30, bryson_state_max=BRYSON, constraint_stride=1,
+                                                            formulation=M.Formulation.PRESTABILISED,
+                                                            move_blocks=(1,) * 30, osqp=TIGHT))
+    assert pre.qp.n == cond.qp.n and pre.qp.m == cond.qp.m
+    a, b = cond.step(x), pre.step(x)
+    assert a.status is b.status is M.SolverStatus.OSQP_SOLVED
+    assert np.any(np.isclose(np.abs(a.u), cond.qp.constraints.u_max, atol=1e-6))
+    np.testing.assert_allclose(b.u, a.u, atol=1e-6)
+    # the objectives differ by the constant x̃_0 terms that the condensed QP leaves out (the
+    # pre-stabilised one keeps none either: both drop terms without z), so compare the plans:
+    # the predicted inputs of the pre-stabilised plan, Ψ x̃_0 + Λ c, are the condensed plan's U
+    dx = x - model.x_eq
+    l = pre.qp.l0 + pre.qp.Gl @ dx
+    du_lo = np.tile(pre.qp.constraints.u_min - model.u_eq, 30)
+    U_pre = (pre.qp.A @ b.z)[:90] - (l[:90] - du_lo)
+    np.testing.assert_allclose(U_pre, a.z[:90], atol=1e-5)
+
+
+def test_prestabilised_structure_and_blocks(model):
+    mpc = M.LinearMpc.for_vehicle(VEH, model, settings())
+    qp = mpc.qp
+    assert qp.formulation is M.Formulation.PRESTABILISED             # the default, by measurement
+    assert qp.move_blocks == M.default_move_blocks(30) == (1, 2, 4, 8, 15)
+    ns = qp.constraints.n_soft
+    assert qp.n == 3 * len(qp.move_blocks) + ns
+    # input rows at k = 0 and the constrained steps below N, then (soft rows) at every constrained step
+    ku = M.prestabilised_input_steps(30, qp.stages)
+    np.testing.assert_array_equal(ku, [0, 1, 3, 6, 9, 12, 15, 18, 21, 24, 27])
+    assert qp.m == 3 * len(ku) + ns * len(qp.stages)
+    # the rows are the predicted inputs: simulate u_k = −K x̃_k + c_{b(k)} with random c̄
+    rng = np.random.default_rng(3)
+    cbar = rng.normal(size=3 * len(qp.move_blocks))
+    z = np.concatenate([cbar, np.zeros(ns)])
+    x = tilted(model, 0.05, 0.2)
+    dx = x - model.x_eq
+    block_of = np.repeat(np.arange(len(qp.move_blocks)), qp.move_blocks)
+    xs, us = dx.copy(), []
+    X = []
+    for k in range(30):
+        u = -qp.K @ xs + cbar[3 * block_of[k]:3 * block_of[k] + 3]
+        us.append(u)
+        xs = model.A @ xs + model.B @ u
+        X.append(xs)
+    U = np.array(us)
+    # row i of the input block: l_i = du_lo − (Ψ x̃_0)_i, so A z − (l − du_lo) = Ψ x̃_0 + Λ T c̄ = ũ_k
+    n_in = 3 * len(ku)
+    l = qp.l0 + qp.Gl @ dx
+    du_lo = np.tile(qp.constraints.u_min - model.u_eq, len(ku))
+    np.testing.assert_allclose((qp.A @ z)[:n_in] - (l[:n_in] - du_lo), U[ku].ravel(), rtol=1e-9, atol=1e-12)
+    # first move = z[u0] − K x̃_0
+    np.testing.assert_allclose(qp.first_move(z, dx), U[0], rtol=1e-12, atol=1e-15)
+    # soft tilt rows at the constrained steps: C_s x̃_k (slack 0)
+    ds_lo = np.tile(qp.constraints.soft_min - qp.constraints.C_soft @ model.x_eq, len(qp.stages))
+    soft = (qp.A @ z)[n_in:] - (l[n_in:] - ds_lo)
+    pred = np.array([qp.constraints.C_soft @ X[k - 1] for k in qp.stages]).ravel()
+    np.testing.assert_allclose(soft, pred, rtol=1e-9, atol=1e-12)
+
+
+def test_prestabilised_gradient_vanishes_with_the_dare(model):
+    # with the DARE's P_N and K the unconstrained optimum is c = 0 exactly: q(x̃_0) = Gq x̃_0 ≈ 0
+    # (no solver involved: the QP's own H and q), so the first move is −K x̃_0 whatever the blocking
+    for blocks in (None, (5, 25), (30,)):
+        mpc = M.LinearMpc.for_vehicle(VEH, model, M.MpcSettings(horizon=30, bryson_state_max=BRYSON,
+                                                                move_blocks=blocks))
+        qp = mpc.qp
+        nc = 3 * len(qp.move_blocks)
+        H = qp.P.toarray()[:nc, :nc]
+        H = np.triu(H) + np.triu(H, 1).T
+        dx = tilted(model, 0.05, 0.3, 0.1) - model.x_eq
+        c_opt = -np.linalg.solve(H, qp.Gq @ dx)
+        assert np.max(np.abs(c_opt)) <= 1e-9 * np.max(np.abs(qp.K @ dx))
+
+
+def test_move_blocks_settings():
+    assert M.default_move_blocks(12) == (1, 2, 4, 5) and M.default_move_blocks(1) == (1,)
+    assert all(sum(M.default_move_blocks(n)) == n for n in range(1, 80))
+    s = M.MpcSettings.from_dict({"horizon": 12, "bryson_state_max": list(BRYSON), "formulation": "prestabilised",
+                                 "move_blocks": [3, 3, 6]}, "d.toml")
+    assert s.move_blocks == (3, 3, 6) and s.warm_start is M.WarmStart.PREVIOUS
+    assert M.MpcSettings(bryson_state_max=BRYSON, formulation=M.Formulation.CONDENSED).warm_start is M.WarmStart.SHIFTED
+    with pytest.raises(M.MpcError, match=r"d\.toml: mpc\.move_blocks = \[3, 3\]: must sum to mpc\.horizon = 12"):
+        M.MpcSettings.from_dict({"horizon": 12, "bryson_state_max": list(BRYSON), "move_blocks": [3, 3]}, "d.toml")
+    with pytest.raises(M.MpcError, match=r"mpc\.move_blocks = \[0, 12\]"):
+        M.MpcSettings.from_dict({"horizon": 12, "bryson_state_max": list(BRYSON), "move_blocks": [0, 12]}, "d.toml")
+
+
 def test_constrained_stages():
     np.testing.assert_array_equal(M.constrained_stages(30, 3), [1, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30])
     np.testing.assert_array_equal(M.constrained_stages(5, 1), [1, 2, 3, 4, 5])

@@ -69,6 +69,19 @@ def test_c_double_equals_python(model, form, tmp_path):
     assert c.fallbacks == py.stats.fallbacks and c.steps == py.stats.steps == 300
 
 
+@pytest.mark.parametrize("form, ws", [(M.Formulation.PRESTABILISED, M.WarmStart.SHIFTED),
+                                      (M.Formulation.CONDENSED, M.WarmStart.PREVIOUS)], ids=["prestab-shifted", "condensed-previous"])
+def test_c_other_warm_starts_equal_python(model, form, ws, tmp_path):
+    # the non-default warm start of each formulation: the same ADMM iterations in C
+    py = M.LinearMpc.for_vehicle(VEH, model, M.MpcSettings(horizon=30, bryson_state_max=BRYSON, formulation=form,
+                                                           warm_start=ws))
+    assert py.warm_start is ws
+    c = CG.compile_mpc(py, tmp_path)
+    for a, b in compare(py, c, model, 150):
+        assert a.status is b.status and a.iterations == b.iterations
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-9, atol=1e-9 * 1.2)
+
+
 def test_c_reference_tracking_equals_python(model, tmp_path):
     # a constant reference (as the balance block's braking reference): s shifted, a yaw rate
     py = make(model)

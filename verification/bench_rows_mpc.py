@@ -46,6 +46,9 @@ BRYSON_STATE_MAX = (1.0, 0.1, 0.5, 1.0, 1.0, 100.0)
 GOAL_MEDIAN_S = 50e-6
 GOAL_P99_S = 200e-6
 GOAL_C_S = 20e-6
+GOAL_RATIO = 7.0          #: textbook median / ours median, same run (issue 10, row 3)
+#: The C compile flag of the timed OSQP-generated code (measured against -O2: README "MPC")
+C_OPT = "-O2"
 
 
 def balance_model(vehicle=VEHICLE, yaw_rate: float = 0.0):
@@ -54,11 +57,20 @@ def balance_model(vehicle=VEHICLE, yaw_rate: float = 0.0):
     return M.DiscreteLinearModel.from_linearisation(linearise(vehicle, op, delay_samples=0))
 
 
-def balance_mpc(model, formulation=M.Formulation.CONDENSED, *, vehicle=VEHICLE, horizon=HORIZON, constraint_stride=None,
+def balance_mpc(model, formulation=None, *, vehicle=VEHICLE, horizon=HORIZON, constraint_stride=None,
                 **osqp_settings):
-    s = M.MpcSettings(horizon=horizon, bryson_state_max=BRYSON_STATE_MAX, formulation=formulation, osqp=osqp_settings,
-                      **({} if constraint_stride is None else {"constraint_stride": constraint_stride}))
+    """The MPC with the design-file defaults (``formulation`` None: MpcSettings' default, the one
+    timed as "ours" in ``tiltup bench``), optionally another formulation or OSQP settings."""
+    kw = {} if formulation is None else {"formulation": formulation}
+    s = M.MpcSettings(horizon=horizon, bryson_state_max=BRYSON_STATE_MAX, osqp=osqp_settings,
+                      **({} if constraint_stride is None else {"constraint_stride": constraint_stride}), **kw)
     return M.LinearMpc.for_vehicle(vehicle, model, s)
+
+
+def benchmark_states(model, steps: int) -> np.ndarray:
+    """The timed state sequence: the closed loop of the condensed MPC (the same sequence as the
+    measurements before the pre-stabilised formulation, so the figures stay comparable)."""
+    return closed_loop_states(balance_mpc(model, M.Formulation.CONDENSED), steps)
 
 
 class TextbookMpc:
@@ -263,7 +275,7 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     """Every timing above as a dict (seconds)."""
     steps = 1000 if quick else 5000
     model = balance_model()
-    X = closed_loop_states(balance_mpc(model), steps)
+    X = benchmark_states(model, steps)
     out = {"vehicle": VEHICLE, "horizon": HORIZON, "rate_hz": 1.0 / model.dt, "steps": steps,
            "cores": os.cpu_count(), "osqp_version": osqp.__version__,
            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
@@ -271,7 +283,9 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     ours = {f.value: time_ours(balance_mpc(model, f), X) for f in M.Formulation}
     out["ours"] = ours
     out["textbook_sparse"] = time_textbook(TextbookMpc(balance_mpc(model, M.Formulation.SPARSE).qp), X)
-    best = min(ours, key=lambda k: ours[k]["wall"]["median_s"])
+    # "ours" for the ratio is the default formulation (what LinearMpc.for_vehicle builds), not the
+    # fastest of this run
+    best = M.MpcSettings(bryson_state_max=BRYSON_STATE_MAX).formulation.value
     out["best"] = best
     out["ratio_median"] = out["textbook_sparse"]["wall"]["median_s"] / ours[best]["wall"]["median_s"]
     out["ratio_p99"] = out["textbook_sparse"]["wall"]["p99_s"] / ours[best]["wall"]["p99_s"]
@@ -279,9 +293,12 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     out["set_operating_point"] = time_set_operating_point(balance_mpc(model, M.Formulation(best)))
     if with_c:
         from controllers.mpc_codegen import CodegenError
-        for key, prec in (("c", "double"), ("c_float", "float")):
+        cases = (("c", None, "double", "-O2"), ("c_O3", None, "double", "-O3"), ("c_float", None, "float", "-O2"),
+                 ("c_condensed", M.Formulation.CONDENSED, "double", "-O2"))
+        for key, form, prec, opt in cases:
             try:
-                out[key] = time_c(balance_mpc(model, M.Formulation.CONDENSED), X, precision=prec)
+                out[key] = time_c(balance_mpc(model, form), X, precision=prec, opt=opt)
+                out[key]["formulation"] = (form or M.Formulation(best)).value
             except (OSError, subprocess.CalledProcessError, CodegenError) as exc:   # no compiler: say so
                 out[key] = {"error": str(exc).splitlines()[0]}
     return out
@@ -292,23 +309,30 @@ def bench_mpc_row(quick: bool) -> list[dict]:
     sparse OSQP MPC over the same closed-loop states; and the OSQP-generated C solve (timed in C)."""
     steps = 500 if quick else 3000
     model = balance_model()
-    X = closed_loop_states(balance_mpc(model), steps)
-    ours = time_ours(balance_mpc(model), X)
+    X = benchmark_states(model, steps)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    mpc = balance_mpc(model)
+    ours = time_ours(mpc, X)
     base = time_textbook(TextbookMpc(balance_mpc(model, M.Formulation.SPARSE).qp), X)
     w, b = ours["wall"], base["wall"]
-    rows = [{"name": f"MPC solve (N = {HORIZON}, {1.0 / model.dt:.0f} Hz, condensed, Python API)", "per": "solve",
+    form = f"{mpc.qp.formulation.value}, {mpc.qp.n} x {mpc.qp.m}"
+    rows = [{"name": f"MPC solve (N = {HORIZON}, {1.0 / model.dt:.0f} Hz, {form}, Python API)", "per": "solve",
              "ours_median_s": w["median_s"], "ours_p99_s": w["p99_s"],
              "baseline_median_s": b["median_s"], "baseline_p99_s": b["p99_s"],
              "ratio": b["median_s"] / w["median_s"],
-             "goal": f"median <= {GOAL_MEDIAN_S * 1e6:.0f} us, p99 <= {GOAL_P99_S * 1e6:.0f} us",
-             "met": bool(w["median_s"] <= GOAL_MEDIAN_S and w["p99_s"] <= GOAL_P99_S),
+             "goal": (f">= {GOAL_RATIO:.0f}x, median <= {GOAL_MEDIAN_S * 1e6:.0f} us, "
+                      f"p99 <= {GOAL_P99_S * 1e6:.0f} us"),
+             "met": bool(w["median_s"] <= GOAL_MEDIAN_S and w["p99_s"] <= GOAL_P99_S
+                         and b["median_s"] / w["median_s"] >= GOAL_RATIO),
              "baseline": "textbook sparse OSQP MPC, OSQP default settings, same Python API",
              "note": (f"iterations median {ours['iterations_median']:.0f}, p99 {ours['iterations_p99']:.0f}; "
-                      f"fallbacks {ours['fallbacks']} of {steps}; CPU p99 {ours['cpu']['p99_s'] * 1e6:.0f} us"),
+                      f"fallbacks {ours['fallbacks']} of {steps}; CPU median {ours['cpu']['median_s'] * 1e6:.1f} us, "
+                      f"p99 {ours['cpu']['p99_s'] * 1e6:.0f} us; baseline CPU p99 {base['cpu']['p99_s'] * 1e6:.0f} us; "
+                      f"load {load:.1f}"),
              "fallbacks": ours["fallbacks"], "steps": steps}]
     from controllers.mpc_codegen import CodegenError
     try:
-        c = time_c(balance_mpc(model), X)
+        c = time_c(mpc, X, opt=C_OPT)
     except (OSError, subprocess.CalledProcessError, CodegenError) as exc:    # no compiler: say so
         rows.append({"name": "MPC solve, OSQP-generated C", "per": "solve", "ours_median_s": math.nan,
                      "goal": f"<= {GOAL_C_S * 1e6:.0f} us", "met": None, "note": f"not built: {str(exc).splitlines()[0]}"})
@@ -319,6 +343,7 @@ def bench_mpc_row(quick: bool) -> list[dict]:
                  "baseline_median_s": w["median_s"], "baseline_p99_s": w["p99_s"],
                  "ratio": w["median_s"] / cw["median_s"], "goal": f"<= {GOAL_C_S * 1e6:.0f} us",
                  "met": bool(cw["median_s"] <= GOAL_C_S), "baseline": "the same MPC through OSQP's Python API",
-                 "note": f"fallbacks {c['fallbacks']} of {steps}; CPU p99 {c['cpu']['p99_s'] * 1e6:.0f} us",
+                 "note": (f"{form}; fallbacks {c['fallbacks']} of {steps}; CPU median {c['cpu']['median_s'] * 1e6:.1f} us, "
+                          f"p99 {c['cpu']['p99_s'] * 1e6:.0f} us"),
                  "steps": steps})
     return rows

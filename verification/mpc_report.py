@@ -6,7 +6,8 @@ point (Ω = 0, nominal ω_f, the design's input delay), with the design file's `
 the defaults; the stage weights default to the balance design's Bryson weights, so with no
 constraint active its first move is the discrete LQR's.  Reported, with units:
 
-* horizon (steps and seconds), formulation, warm start, constraint stride, OSQP settings;
+* horizon (steps and seconds), formulation, warm start, constraint stride, move blocks (pre-stabilised),
+  OSQP settings;
 * the constraints: wheel torque and flywheel torque limits, the (soft) wheel-speed bound, the
   soft tilt bound and its penalty;
 * the QP: variables, rows, non-zeros;
@@ -49,7 +50,7 @@ def mpc_section(ctx):
     tight = M.LinearMpc.for_vehicle(ctx.vehicle, model, M.MpcSettings(**{
         **{f: getattr(settings, f) for f in ("horizon", "Q", "R", "bryson_state_max", "bryson_input_max",
                                              "soft_tilt_deg", "soft_penalty", "wheel_speed_fraction",
-                                             "constraint_stride", "formulation", "warm_start")},
+                                             "constraint_stride", "formulation", "warm_start", "move_blocks")},
         "osqp": TIGHT, "source": settings.source}))
     K, _, _ = ct.dlqr(model.A, model.B, qp.Q, qp.R)
     x = model.x_eq.copy()
@@ -81,6 +82,7 @@ def mpc_section(ctx):
         "horizon": qp.horizon, "horizon_s": qp.horizon * model.dt, "dt": model.dt,
         "formulation": qp.formulation.value, "warm_start": mpc.warm_start.value,
         "constraint_stride": qp.constraint_stride, "constrained_steps": qp.stages.tolist(),
+        "move_blocks": list(qp.move_blocks),
         "osqp": mpc.osqp_settings, "accept_inaccurate": mpc.accept_inaccurate,
         "u_max": c.u_max.tolist(), "wheel_speed_bound": wheel, "wheel_speed_soft": n_soft >= 3,
         "soft_tilt_deg": settings.soft_tilt_deg, "soft_penalty": qp.soft_penalty,
@@ -95,7 +97,8 @@ def mpc_section(ctx):
     lines = [
         f"MPC (controllers/mpc.py, OSQP): horizon {qp.horizon} steps = {qp.horizon * model.dt * 1e3:.4g} ms, "
         f"{qp.formulation.value} QP ({qp.n} variables, {qp.m} rows), {mpc.warm_start.value} warm start, "
-        f"state constraints at steps {', '.join(map(str, qp.stages))}",
+        f"state constraints at steps {', '.join(map(str, qp.stages))}"
+        + (f"; c blocked over {', '.join(map(str, qp.move_blocks))} steps" if qp.move_blocks else ""),
         f"  limits: wheel torque {c.u_max[0]:.4g} N m, flywheel torque {c.u_max[2]:.4g} N m (hard); "
         f"wheel speed {wheel[0] if wheel else float('nan'):.4g} rad/s ({'soft' if n_soft >= 3 else 'hard'}); "
         f"tilt {settings.soft_tilt_deg:.4g} deg (soft, penalty {qp.soft_penalty:.3g} per rad^2)",
