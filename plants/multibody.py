@@ -167,6 +167,8 @@ class PlantModel:
     kappa: tuple = field(init=False, repr=False, compare=False)          #: κ_j, each (n,), read-only
     hull_free: np.ndarray = field(init=False, repr=False, compare=False)  #: (2, n) rad: no hull contact for lo < θ < hi
     motor_t: tuple = field(init=False, repr=False, compare=False)        #: (τ_max, ω_max, 1/(taper ω_max)), each (3, n), rows (f, L, R)
+    kappa_g: tuple = field(init=False, repr=False, compare=False)        #: κ_g of the general path, each (n,), read-only
+    aug0: np.ndarray = field(init=False, repr=False, compare=False)      #: (n, 13, 13) θ-independent part of the general path's matrix
 
     def __post_init__(self):
         p = np.array(self.p, dtype=float)
@@ -195,11 +197,16 @@ class PlantModel:
         smax = np.ascontiguousarray(arrays["speed_max"][:, _TAU_FLR].T)
         motor = (np.ascontiguousarray(arrays["tau_max"][:, _TAU_FLR].T), smax, 1.0 / (self.speed_taper * smax))
         free = _hull_free_interval(arrays["corners"], p[:, _R_IDX])
-        for a in (*kap, *motor, free):
+        kap_g = tuple(np.broadcast_to(np.asarray(c, dtype=float), (n,)).copy()
+                      for c in dyn.general_coefficients(np.ascontiguousarray(p.T)))
+        aug0 = _general_template(p, kap_g)
+        for a in (*kap, *motor, free, *kap_g, aug0):
             a.setflags(write=False)
         object.__setattr__(self, "kappa", kap)
         object.__setattr__(self, "motor_t", motor)
         object.__setattr__(self, "hull_free", free)
+        object.__setattr__(self, "kappa_g", kap_g)
+        object.__setattr__(self, "aug0", aug0)
 
     @property
     def n(self) -> int:
@@ -248,19 +255,38 @@ def _u9(x):
     return u
 
 
-def _mass_forcing(theta, u9, p):
-    """M (n,9,9) and f (n,9) on the contact manifold."""
-    n = theta.shape[0]
-    pt = p.T
-    Mflat = dyn.mass_matrix(theta, pt, NUMPY)
-    M = np.empty((n, 81))
-    for i, e in enumerate(Mflat):
-        M[:, i] = e
-    ff = dyn.forcing(theta, *u9.T, pt, NUMPY)
-    f = np.empty((n, 9))
-    for i, e in enumerate(ff):
-        f[:, i] = e
-    return M.reshape(n, 9, 9), f
+# Position of each of the 9 speeds among the general path's unknowns: F rows/columns 0..6, C rows 7, 8.
+_POS = {int(j): i for i, j in enumerate(_F)} | {int(c): 7 + i for i, c in enumerate(_C)}
+
+
+def _mass_slots(pairs):
+    """(row, column, mirrored) in the general path's matrix of M's (row, column) entries; F×F entries
+    are given as the lower triangle and mirrored (M is symmetric), C×F ones are the normal-load rows."""
+    held = {int(c) for c in _C}
+    return tuple((_POS[r], _POS[c], r not in held and r != c) for r, c in pairs)
+
+
+_MASS_CONSTANT = _mass_slots(dyn.GENERAL_MASS_CONSTANT)
+_MASS_VARYING = _mass_slots(dyn.GENERAL_MASS_VARYING)
+
+
+def _put_mass(A, slots, entries):
+    for (i, j, mirrored), e in zip(slots, entries):
+        A[:, i, j] = e
+        if mirrored:
+            A[:, j, i] = e
+
+
+def _general_template(p, kappa_g) -> np.ndarray:
+    """(n, 13, 13): the θ-independent part of the general path's matrix (module docstring): the
+    wheel contact Jacobian blocks −J_tᵀ, −J_NCᵀ and the constant entries of M."""
+    J = wheel_contact_jacobian(p)              # (n, 6, 9): xL, xR, yL, yR, zL, zR
+    A = np.zeros((p.shape[0], 13, 13))
+    A[:, :7, 9:13] = -np.transpose(J[:, :4, _F], (0, 2, 1))
+    A[:, 7:9, 9:13] = -np.transpose(J[:, :4, _C], (0, 2, 1))
+    A[:, 7:9, 7:9] = -np.transpose(J[:, 4:6, _C], (0, 2, 1))
+    _put_mass(A, _MASS_CONSTANT, dyn.general_mass_constant(kappa_g))
+    return A
 
 
 def _hull_forces(theta, u9, p, corners, mu, contact: ContactSettings):
@@ -269,7 +295,7 @@ def _hull_forces(theta, u9, p, corners, mu, contact: ContactSettings):
     Each corner c below the floor (penetration δ = −(r + height) > 0) pushes with
     F_n = max(0, k δ − c_d ż) and drags with the regularised Coulomb force −μ F_n v_t / √(|v_t|² + v_ε²)
     (v = J_c u its heading-frame velocity); Q = Σ_c J_cᵀ F_c.  Computed with corners on the first
-    axis, (8, n), from the generated point Jacobian (its literal zeros skipped).
+    axis, (8, n), by the generated ``point_velocity`` (J_c u) and ``point_generalised_force`` (J_cᵀ F).
     """
     n = theta.shape[0]
     cx, cy, cz = (np.ascontiguousarray(corners[:, :, k].T) for k in range(3))   # (8, n)
@@ -284,18 +310,14 @@ def _hull_forces(theta, u9, p, corners, mu, contact: ContactSettings):
         # Only the corners that touch in some trial (typically the 2 or 4 of one edge or face).
         cx, cy, cz, pen, touching = cx[rows], cy[rows], cz[rows], pen[rows], touching[rows]
     c = contact
-    ut = np.ascontiguousarray(u9.T)                        # (9, n)
-    Jl = dyn.point_jacobian(theta, cx, cy, cz, pt, NUMPY)   # 27 entries: rows x, y, z of J_c (3 × 9)
-    # v_k = Σ_j J_kj u_j   (k = x, y, z heading-frame components)
-    vel = [_dot(Jl[9 * k:9 * k + 9], ut) for k in range(3)]
+    # v = J_c u  (heading-frame components x, y, z of each corner's velocity)
+    vx, vy, vz = dyn.point_velocity(theta, cx, cy, cz, *u9[:, _F].T, pt, NUMPY)
     # F_n = max(0, k δ − c_d ż) where touching
-    Fn = np.where(touching, np.maximum(0.0, c.hull_stiffness * pen - c.hull_damping * vel[2]), 0.0)
-    scale = mu * Fn / np.sqrt(vel[0] * vel[0] + vel[1] * vel[1] + c.slip_velocity**2)
-    F = (-vel[0] * scale, -vel[1] * scale, Fn)
-    # Q_j = Σ_c Σ_k J_kj F_k
+    Fn = np.where(touching, np.maximum(0.0, c.hull_stiffness * pen - c.hull_damping * vz), 0.0)
+    scale = mu * Fn / np.sqrt(vx * vx + vy * vy + c.slip_velocity**2)
+    # Q = Σ_c J_cᵀ F_c
     Q = np.zeros((n, 9))
-    for j in range(9):
-        col = _dot([Jl[9 * k + j] for k in range(3)], F)
+    for j, col in enumerate(dyn.point_generalised_force(theta, cx, cy, cz, -vx * scale, -vy * scale, Fn, pt, NUMPY)):
         if not _is_zero(col):
             Q[:, j] = np.sum(col, axis=0)       # every F_k is (8, n), so col is too
     return Q, Fn.sum(axis=0)
@@ -343,64 +365,69 @@ def rhs(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, *, mu_ov
 
 def rhs_general(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, *, mu_override=None):
     """The general path of :func:`rhs`: one augmented linear solve per trial (any contact mode, holds).
+
+    M and f on the wheel manifold come from the hoisted ``general_*`` functions (polynomials in
+    sin θ, cos θ and the 7 free speeds with per-model coefficients κ_g); the θ-independent part of
+    the matrix is the model's template ``aug0``.  The stick/slip rows are selected per trial by 0/1
+    weights rather than by boolean indexing (one array operation per row for the whole batch).
     """
     n = x.shape[0]
-    p = model.p
     theta = x[:, S.THETA]
-    u9 = _u9(x)
-    M, f = _mass_forcing(theta, u9, p)
+    st, ct = np.sin(theta), np.cos(theta)
+    sp = x[:, S.V:]                            # the 7 free speeds (v, v_lat, Ω, θ̇, ω_f, ω_L, ω_R)
+    kg = model.kappa_g
     tau = motor_torque(tau_cmd, motor_speeds(x), model.tau_max, model.speed_max, model.speed_taper)
-    if model.contact.hull:
-        Qh, hullN = _hull_forces(theta, u9, p, model.corners, model.mu, model.contact)
-        f = f + Qh
-    else:
-        hullN = np.zeros(n)
-    fF = f[:, _F].copy()
-    fF[np.arange(n)[:, None], _TAU_ROWS[None, :]] += tau
-    fC = f[:, _C]
-    Jw = wheel_contact_jacobian(p)              # (n, 6, 9)
-    Jt = Jw[:, :4, :]                            # tangential rows
     mu = model.mu if mu_override is None else mu_override
     eps = model.contact.slip_velocity
     beta = model.contact.baumgarte
     k = 0 if hold is None else len(hold.speeds)
     m = 13 + k
-    Aug = np.zeros((n, m, m))
+    if k:
+        Aug = np.zeros((n, m, m))
+        Aug[:, :13, :13] = model.aug0
+    else:
+        Aug = model.aug0.copy()
     b = np.zeros((n, m))
-    # Dynamics rows.
-    Aug[:, :7, :7] = M[:, _F[:, None], _F[None, :]]
-    Aug[:, 7:9, :7] = M[:, _C[:, None], _F[None, :]]
-    Aug[:, :7, 9:13] = -np.transpose(Jt[:, :, _F], (0, 2, 1))
-    Aug[:, 7:9, 9:13] = -np.transpose(Jt[:, :, _C], (0, 2, 1))
-    Aug[:, 7:9, 7:9] = -np.transpose(Jw[:, 4:6, _C], (0, 2, 1))
-    b[:, :7] = fF
-    b[:, 7:9] = fC
-    # Friction rows.
-    s = np.einsum("nij,nj->ni", Jt, u9)          # slip velocities xL, xR, yL, yR
+    # Dynamics rows:  M_FF u̇_F − J_tFᵀ λ = f_F + Q_F + τ,   M_CF u̇_F − J_NCᵀ N − J_tCᵀ λ = f_C + Q_C
+    _put_mass(Aug, _MASS_VARYING, dyn.general_mass(st, ct, kg))
+    for i, e in enumerate(dyn.general_forcing(st, ct, *sp.T, kg)):
+        if not _is_zero(e):
+            b[:, _POS[i]] = e
+    if model.contact.hull:
+        Qh, hullN = _hull_forces(theta, _u9(x), model.p, model.corners, model.mu, model.contact)
+        b[:, :7] += Qh[:, _F]
+        b[:, 7:9] += Qh[:, _C]
+    else:
+        hullN = np.zeros(n)
+    b[:, _TAU_ROWS] += tau
+    # Slip velocities s = J_t u (xL, xR, yL, yR); the template holds −J_tFᵀ.
+    JtF = Aug[:, :7, 9:13]
+    s = -np.einsum("njk,nj->nk", JtF, sp)
     slip = np.stack([s[:, [0, 2]], s[:, [1, 3]]], axis=1)   # (n, wheel, [lon, lat])
     norm = np.sqrt(np.sum(slip**2, axis=2) + eps**2)          # (n, 2)
-    stickL, stickR = stick[:, 0], stick[:, 1]
-    for w, (rx, ry) in enumerate(((9, 11), (10, 12))):
-        st = stick[:, w]
-        # x row of wheel w.
-        Aug[st, rx, :7] = Jt[st][:, w, _F]
-        b[st, rx] = -beta * s[st, w]
-        sl = ~st
-        Aug[sl, rx, 9 + w] = 1.0
-        Aug[sl, rx, 7 + w] = mu[sl] * slip[sl, w, 0] / norm[sl, w]
-    # y rows: lateral stick constraint once; second sticking wheel shares the force equally.
-    both = stickL & stickR
-    onlyL = stickL & ~stickR
-    onlyR = stickR & ~stickL
-    for mask, row in ((stickL, 11), (onlyR, 12)):
-        Aug[mask, row, :7] = Jt[mask][:, 2, _F]
-        b[mask, row] = -beta * s[mask, 2]
-    Aug[both, 12, 11] = 1.0
-    Aug[both, 12, 12] = -1.0
-    for w, row, mask in ((0, 11, ~stickL), (1, 12, ~stickR)):
-        Aug[mask, row, row] = 1.0
-        Aug[mask, row, 7 + w] = mu[mask] * slip[mask, w, 1] / norm[mask, w]
-    del onlyL
+    w_st = stick.astype(float)                                # 1 where the wheel sticks
+    w_sl = 1.0 - w_st
+    # x rows.  Stick: J_x u̇ = −β s_x.  Slip: λ_x + μ N s_x/√(|s|² + v_ε²) = 0.
+    for w in (0, 1):
+        rx = 9 + w
+        Aug[:, rx, :7] = -w_st[:, w, None] * JtF[:, :, w]
+        b[:, rx] = -beta * s[:, w] * w_st[:, w]
+        Aug[:, rx, 9 + w] = w_sl[:, w]
+        Aug[:, rx, 7 + w] = w_sl[:, w] * mu * slip[:, w, 0] / norm[:, w]
+    # y rows: the lateral stick constraint once (row 11 if the left wheel sticks, else row 12 if the
+    # right one does); with both sticking the second row shares the force equally (λ_yL = λ_yR).
+    both = w_st[:, 0] * w_st[:, 1]
+    only_r = w_st[:, 1] * w_sl[:, 0]
+    Jy = -JtF[:, :, 2]
+    Aug[:, 11, :7] = w_st[:, 0, None] * Jy
+    b[:, 11] = -beta * s[:, 2] * w_st[:, 0]
+    Aug[:, 11, 11] = w_sl[:, 0]
+    Aug[:, 11, 7] = w_sl[:, 0] * mu * slip[:, 0, 1] / norm[:, 0]
+    Aug[:, 12, :7] = only_r[:, None] * Jy
+    b[:, 12] = -beta * s[:, 2] * only_r
+    Aug[:, 12, 11] = both
+    Aug[:, 12, 12] = w_sl[:, 1] - both
+    Aug[:, 12, 8] = w_sl[:, 1] * mu * slip[:, 1, 1] / norm[:, 1]
     if k:
         G = np.zeros((k, 7))
         D = np.zeros((7, k))
@@ -445,6 +472,13 @@ def rk4_step(x, tau_cmd, stick, model: PlantModel, dt, hold=None, mu_override=No
     Trials rolling without a hold take the fast path in the transposed layout (:func:`_rk4_rolling`),
     the others four evaluations of :func:`rhs_general`; a mixed batch is split once per step.
     """
+    x_next, aux, _ = rk4_step_k1(x, tau_cmd, stick, model, dt, hold, mu_override)
+    return x_next, aux
+
+
+def rk4_step_k1(x, tau_cmd, stick, model: PlantModel, dt, hold=None, mu_override=None):
+    """:func:`rk4_step` that also returns its first stage k1 = ẋ(x) (n, 13): the same arithmetic as
+    ``rhs(x, tau_cmd, stick, model, hold)``, so a caller that needs ẋ at x gets it for free."""
     fast = rolling_rows(stick, hold)
     if fast.all():
         return _rk4_rolling(x, tau_cmd, model, dt)
@@ -454,17 +488,19 @@ def rk4_step(x, tau_cmd, stick, model: PlantModel, dt, hold=None, mu_override=No
         # whatever the other trials of its batch do.
         n = x.shape[0]
         fi, gi, sub_f, sub_g = _split_models(model, fast)
-        x_f, a_f = _rk4_rolling(x[fi], tau_cmd[fi], sub_f, dt)
+        x_f, a_f, k_f = _rk4_rolling(x[fi], tau_cmd[fi], sub_f, dt)
         mo = mu_override if mu_override is None or np.ndim(mu_override) == 0 else np.asarray(mu_override)[gi]
-        x_g, a_g = rk4_step(x[gi], tau_cmd[gi], stick[gi], sub_g, dt, None, mo)
+        x_g, a_g, k_g = rk4_step_k1(x[gi], tau_cmd[gi], stick[gi], sub_g, dt, None, mo)
         out = np.empty((n, S.NX))
         out[fi], out[gi] = x_f, x_g
-        return out, _merge_aux(n, fi, gi, a_f, a_g)
+        k1 = np.empty((n, S.NX))
+        k1[fi], k1[gi] = k_f, k_g
+        return out, _merge_aux(n, fi, gi, a_f, a_g), k1
     k1, aux = rhs(x, tau_cmd, stick, model, hold, mu_override=mu_override)
     k2, _ = rhs(x + 0.5 * dt * k1, tau_cmd, stick, model, hold, mu_override=mu_override)
     k3, _ = rhs(x + 0.5 * dt * k2, tau_cmd, stick, model, hold, mu_override=mu_override)
     k4, _ = rhs(x + dt * k3, tau_cmd, stick, model, hold, mu_override=mu_override)
-    return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), aux
+    return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), aux, k1
 
 
 # --- initial states -------------------------------------------------------------------------
@@ -524,6 +560,7 @@ class Plant:
         self.x = None
         self.stick = None
         self.aux = None
+        self.xdot0 = None
 
     def reset(self, x0):
         x0 = as_array(x0, "x0")
@@ -531,6 +568,7 @@ class Plant:
         self.x = x0
         self.stick = np.ones((self.model.n, 2), dtype=bool)
         self.aux = None
+        self.xdot0 = None
         return self.x
 
     def torque_command(self, command):
@@ -541,9 +579,14 @@ class Plant:
         return np.where(self.servo[None, :], servo_tau, command)
 
     def substep(self, command):
-        """One RK4 step of ``settings.dt``; returns the aux outputs at the start of the step."""
+        """One RK4 step of ``settings.dt``; returns the aux outputs at the start of the step.
+
+        ``xdot0`` is then ẋ at the state the step started from (its first RK4 stage): exactly what
+        :meth:`derivative` would have returned just before the step.
+        """
         tau_cmd = self.torque_command(command)
-        self.x, aux = rk4_step(self.x, tau_cmd, self.stick, self.model, self.settings.dt, self.hold, self.mu_override)
+        self.x, aux, self.xdot0 = rk4_step_k1(self.x, tau_cmd, self.stick, self.model, self.settings.dt, self.hold,
+                                              self.mu_override)
         mu = self.model.mu if self.mu_override is None else self.mu_override
         self.stick = update_stick(self.stick, aux, mu, self.model.contact.stick_velocity)
         self.aux = aux
@@ -804,7 +847,7 @@ def rhs_rolling(x, tau_cmd, model: PlantModel):
 
 
 def _rk4_rolling(x, tau_cmd, model: PlantModel, dt):
-    """RK4 step on the fast path in the transposed layout; Aux at the start of the step."""
+    """RK4 step on the fast path in the transposed layout; (x_next, Aux at the start, k1 (n, 13))."""
     xt = np.ascontiguousarray(np.asarray(x, dtype=float).T)
     motors = _MotorLimits(tau_cmd, model)
     k1, parts = _rolling_eval(xt, motors, model, True)
@@ -819,7 +862,7 @@ def _rk4_rolling(x, tau_cmd, model: PlantModel, dt):
     k2 += k4
     k2 *= dt / 6.0
     k2 += xt
-    return np.ascontiguousarray(k2.T), _aux_from_rows(parts, xt.shape[1])
+    return np.ascontiguousarray(k2.T), _aux_from_rows(parts, xt.shape[1]), k1.T
 
 
 def subset_model(model: PlantModel, idx) -> PlantModel:
@@ -834,7 +877,8 @@ def subset_model(model: PlantModel, idx) -> PlantModel:
                         ("speed_max", model.speed_max[idx]), ("corners", model.corners[idx]),
                         ("contact", model.contact), ("speed_taper", model.speed_taper),
                         ("kappa", tuple(c[idx] for c in model.kappa)), ("hull_free", model.hull_free[:, idx]),
-                        ("motor_t", tuple(a[:, idx] for a in model.motor_t))):
+                        ("motor_t", tuple(a[:, idx] for a in model.motor_t)),
+                        ("kappa_g", tuple(c[idx] for c in model.kappa_g)), ("aug0", model.aug0[idx])):
         object.__setattr__(sub, name, value)
     return sub
 

@@ -104,6 +104,50 @@ def test_rolling_functions_equal_the_unhoisted_expressions(derived):
             np.testing.assert_allclose(np.array(g, dtype=float), ref, rtol=1e-10, atol=1e-8, err_msg=name)
 
 
+def test_general_functions_equal_the_unhoisted_expressions(derived):
+    """Generated general_* (M's rows F and C, f; polynomials in κ_g) and the hull point functions
+    against the sympy M, f and point Jacobian before hoisting, on the manifold v_z = φ̇ = 0."""
+    model, ex = derived
+    th, u = ex["theta"], ex["u"]
+    params = model["params"]
+    fM = sm.lambdify([th, u, params], ex["M"], "numpy")
+    ff = sm.lambdify([th, u, params], ex["f"], "numpy")
+    pxyz = sm.symbols("p_x p_y p_z", real=True)
+    fJ = sm.lambdify([th, *pxyz, params], ex["Jp"], "numpy")
+    free, held = list(derive.GENERAL_FREE), list(derive.GENERAL_HELD)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        p = _random_params(rng, 1)[0]
+        theta = rng.uniform(-np.pi, np.pi)
+        uu = rng.normal(0, 3, size=9)
+        uu[held] = 0.0
+        uu[6] = rng.uniform(-1200, 1200)
+        M_ref = np.array(fM(theta, uu, p), dtype=float)
+        g = dyn.general_coefficients(p)
+        assert len(g) == dyn.N_GENERAL_COEFFICIENTS
+        M_gen = np.zeros((9, 9))
+        for (r, c), e in zip(dyn.GENERAL_MASS_CONSTANT + dyn.GENERAL_MASS_VARYING,
+                             dyn.general_mass_constant(g) + dyn.general_mass(np.sin(theta), np.cos(theta), g)):
+            M_gen[r, c] = e
+        # Every nonzero entry of the lower triangle of M[F, F] and of M[C, F] is listed exactly once.
+        want = np.zeros((9, 9), dtype=bool)
+        want[np.ix_(free, free)] = np.tril(np.ones((7, 7), dtype=bool))
+        want[np.ix_(held, free)] = True
+        listed = dyn.GENERAL_MASS_CONSTANT + dyn.GENERAL_MASS_VARYING
+        assert len(set(listed)) == len(listed)
+        np.testing.assert_allclose(M_gen[want], M_ref[want], rtol=1e-12, atol=1e-12)
+        assert all(want[rc] for rc in listed)
+        f_gen = np.array(dyn.general_forcing(np.sin(theta), np.cos(theta), *uu[free], g), dtype=float)
+        np.testing.assert_allclose(f_gen, np.array(ff(theta, uu, p), dtype=float).ravel(), rtol=1e-11, atol=1e-9)
+        c = rng.normal(0, 0.1, size=3)
+        J = np.array(fJ(theta, *c, p), dtype=float)
+        F = rng.normal(0, 50, size=3)
+        np.testing.assert_allclose(np.array(dyn.point_velocity(theta, *c, *uu[free], p, NUMPY), dtype=float), J @ uu,
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(np.array(dyn.point_generalised_force(theta, *c, *F, p, NUMPY), dtype=float), J.T @ F,
+                                   rtol=1e-12, atol=1e-12)
+
+
 def _nonholonomic_kane():
     """Rolling vehicle built directly with nonholonomic constraints (no roll/height freedom)."""
     p = sm.symbols(derive.PARAM_NAMES, real=True)

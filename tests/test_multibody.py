@@ -351,3 +351,69 @@ def test_rolling_core_is_backend_generic_casadi_equals_numpy():
     ud, cf = f(np.sin(x[S.THETA]), np.cos(x[S.THETA]), *x[S.V:], *aux.tau[0])   # the applied (saturated) torques
     np.testing.assert_allclose(np.asarray(ud).ravel(), xd[0, S.V:], rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(np.asarray(cf).ravel()[:2], aux.normal[0], rtol=1e-12, atol=1e-9)
+
+
+def test_general_path_solves_its_equations_in_every_contact_mode():
+    """rhs_general's ẋ and Aux satisfy the equations of the module docstring, rebuilt here from the
+    plain generated M(θ) and f (not the hoisted general_* the path uses) and the wheel Jacobian:
+    M u̇ = f + τ + Σ J_kᵀ F_k on all 9 rows, stick rows J u̇ = −β J u, slip rows the regularised
+    Coulomb law, and an equal lateral split with both wheels sticking; every stick pattern, no hull."""
+    from plants.generated import dynamics as dyn
+    from plants.multibody import NUMPY, motor_speeds, rhs_general, wheel_contact_jacobian
+    rng = np.random.default_rng(13)
+    n = 24
+    model = PlantModel.from_vehicle(REF, n, contact=NO_HULL)
+    X = _random_states(rng, model.p[0], n)
+    U = rng.uniform(-2.0, 2.0, size=(n, 3))
+    stick = np.array([[a, b] for a in (True, False) for b in (True, False)] * (n // 4))
+    xd, aux = rhs_general(X, U, stick, model)
+    c = model.contact
+    tau = motor_torque(U, motor_speeds(X), model.tau_max, model.speed_max, model.speed_taper)
+    J = wheel_contact_jacobian(model.p)                        # rows xL, xR, yL, yR, zL, zR
+    F = np.concatenate([aux.ground, aux.normal], axis=1)       # the forces on those rows
+    for i in range(n):
+        u = np.zeros(9)
+        u[[0, 1, 4, 5, 6, 7, 8]] = X[i, S.V:]
+        ud = np.zeros(9)
+        ud[[0, 1, 4, 5, 6, 7, 8]] = xd[i, S.V:]
+        M = np.array([float(e) for e in dyn.mass_matrix(X[i, S.THETA], model.p[i], NUMPY)]).reshape(9, 9)
+        f = np.array([float(e) for e in dyn.forcing(X[i, S.THETA], *u, model.p[i], NUMPY)])
+        gen = np.zeros(9)
+        gen[[7, 8, 6]] = tau[i]                                # τ_L, τ_R, τ_f on ω_L, ω_R, ω_f
+        np.testing.assert_allclose(M @ ud, f + gen + J[i].T @ F[i], rtol=1e-9, atol=1e-8)
+        s = J[i, :4] @ u                                       # slip velocities xL, xR, yL, yR
+        norm = np.sqrt(s[[0, 1]] ** 2 + s[[2, 3]] ** 2 + c.slip_velocity ** 2)   # per wheel (L, R)
+        for w in (0, 1):
+            if stick[i, w]:
+                assert J[i, w] @ ud == pytest.approx(-c.baumgarte * s[w], rel=1e-9, abs=1e-9)
+            else:
+                N = aux.normal[i, w]
+                assert aux.ground[i, w] == pytest.approx(-model.mu[i] * N * s[w] / norm[w], rel=1e-9, abs=1e-9)
+                assert aux.ground[i, 2 + w] == pytest.approx(-model.mu[i] * N * s[2 + w] / norm[w], rel=1e-9, abs=1e-9)
+        if stick[i].any():
+            assert J[i, 2] @ ud == pytest.approx(-c.baumgarte * s[2], rel=1e-9, abs=1e-9)
+        if stick[i].all():
+            assert aux.ground[i, 2] == pytest.approx(aux.ground[i, 3], rel=1e-12, abs=1e-9)
+
+
+def test_substep_k1_is_the_derivative_before_the_step():
+    """Plant.xdot0 after a substep is exactly (bitwise) Plant.derivative() at the state the step left,
+    in a batch with rolling, slipping and hull-contact trials (the closed loop's IMU uses it)."""
+    rng = np.random.default_rng(14)
+    n = 12
+    model = PlantModel.from_vehicle(REF, n)
+    plant = Plant(model)
+    X = _random_states(rng, model.p[0], n)
+    X[:3, S.THETA] = model.hull_free[1, :3] + 0.02                 # hull corners below the floor
+    plant.reset(X)
+    plant.stick[::3, 0] = False
+    plant.stick[1::4, 1] = False
+    U = rng.uniform(-1.0, 1.0, size=(n, 3))
+    for _ in range(3):
+        before, _ = plant.derivative(U)
+        plant.substep(U)
+        assert np.array_equal(plant.xdot0, before)
+    plant.stick[:] = True                                           # all rolling: the fused fast step
+    before, _ = plant.derivative(U)
+    plant.substep(U)
+    assert np.array_equal(plant.xdot0, before)

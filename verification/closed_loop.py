@@ -118,18 +118,25 @@ class PlantBlock:
         applied = np.zeros((n, 3))
         power = np.zeros(n)
         samples = []
+        waiting = None        # state of an IMU sample inside the period, whose ẋ the next substep gives
         for k in range(self.substeps):
             x_prev = self.plant.x.copy() if not self.diverged.all() else None
             aux = self.plant.substep(command)
+            if waiting is not None:
+                # ẋ at the sample's state is this substep's first RK4 stage (Plant.xdot0), the same
+                # numbers Plant.derivative gives there: one plant evaluation fewer per sample.
+                samples.append(self._imu_sample(waiting, self.plant.xdot0))
+                waiting = None
             self._guard(x_prev)
             slipping |= ~self.plant.stick.all(axis=1)
             applied += aux.tau
             # mechanical power drawn by the motors, Σ max(τ ω, 0), at the start of the substep
             power += np.sum(np.maximum(aux.tau * motor_speeds(self.plant.x), 0.0), axis=1)
             if (k + 1) % self.imu_every == 0:
-                xd, _ = self.plant.derivative(command)
-                w, f = imu_truth(self.plant.x, xd, self.position, self.g)
-                samples.append(self.imu.step(w + self.gyro_offset, f + self.accel_offset))
+                if k + 1 < self.substeps:
+                    waiting = self.plant.x
+                else:
+                    samples.append(self._imu_sample(self.plant.x, self.plant.derivative(command)[0]))
         x = self.plant.x
         counts = self.encoders.step(x[:, [S.WL_ANG, S.WR_ANG]])
         sample = average_samples(samples, counts)
@@ -137,6 +144,10 @@ class PlantBlock:
         power = np.where(self.diverged, 0.0, power / self.substeps)
         return sample, PeriodTruth(x, slipping, applied, power, x[:, S.FW_SPEED].copy(), self.diverged.copy())
 
+
+    def _imu_sample(self, x, xd):
+        w, f = imu_truth(x, xd, self.position, self.g)
+        return self.imu.step(w + self.gyro_offset, f + self.accel_offset)
 
     def _guard(self, x_prev) -> None:
         """A trial whose integration blew up is frozen at its last pose, at rest, and flagged: the batch

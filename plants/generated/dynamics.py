@@ -207,6 +207,61 @@ def point_height(theta, p_x, p_y, p_z, p, B):
     return [-p_x*sin(theta) + p_z*cos(theta)]
 
 
+def point_velocity(theta, p_x, p_y, p_z, u1, u2, u5, u6, u7, u8, u9, p, B):
+    sin, cos = B.sin, B.cos
+    g = p[0]
+    m_c = p[1]
+    c_x = p[2]
+    c_y = p[3]
+    c_z = p[4]
+    I_cx = p[5]
+    I_cy = p[6]
+    I_cz = p[7]
+    m_f = p[8]
+    f_x = p[9]
+    f_y = p[10]
+    f_z = p[11]
+    I_fa = p[12]
+    I_ft = p[13]
+    r = p[14]
+    d = p[15]
+    m_w = p[16]
+    I_wa = p[17]
+    I_wt = p[18]
+    t0 = sin(theta)
+    t1 = cos(theta)
+    t2 = p_x*t1 + p_z*t0
+    return [-p_y*u5 + u1 - u6*(p_x*t0 - p_z*t1), t2*u5 + u2, -t2*u6]
+
+
+def point_generalised_force(theta, p_x, p_y, p_z, F_x, F_y, F_z, p, B):
+    sin, cos = B.sin, B.cos
+    g = p[0]
+    m_c = p[1]
+    c_x = p[2]
+    c_y = p[3]
+    c_z = p[4]
+    I_cx = p[5]
+    I_cy = p[6]
+    I_cz = p[7]
+    m_f = p[8]
+    f_x = p[9]
+    f_y = p[10]
+    f_z = p[11]
+    I_fa = p[12]
+    I_ft = p[13]
+    r = p[14]
+    d = p[15]
+    m_w = p[16]
+    I_wa = p[17]
+    I_wt = p[18]
+    t0 = sin(theta)
+    t1 = cos(theta)
+    t2 = p_x*t0 - p_z*t1
+    t3 = p_x*t1 + p_z*t0
+    return [F_x, F_y, F_z, F_y*t2 + F_z*p_y, -F_x*p_y + F_y*t3, -F_x*t2 - F_z*t3, 0, 0, 0]
+
+
 def energy(theta, u1, u2, u3, u4, u5, u6, u7, u8, u9, z_O, p, B):
     sin, cos = B.sin, B.cos
     g = p[0]
@@ -502,5 +557,114 @@ def rolling_hull_contact(Q0, Q1, Q2, Q3, Q4, Q5, Q6, Q7, Q8, k):
     k63 = k[63]
     k64 = k[64]
     return [-Q2, Q1*k63 + Q3*k64, Q7*k6, Q8*k6, -Q1]
+
+
+N_GENERAL_COEFFICIENTS = 22
+
+
+def general_coefficients(p):
+    """κ (list of N_GENERAL_COEFFICIENTS): parameter-only coefficients of the general_* functions."""
+    g = p[0]
+    m_c = p[1]
+    c_x = p[2]
+    c_y = p[3]
+    c_z = p[4]
+    I_cx = p[5]
+    I_cy = p[6]
+    I_cz = p[7]
+    m_f = p[8]
+    f_x = p[9]
+    f_y = p[10]
+    f_z = p[11]
+    I_fa = p[12]
+    I_ft = p[13]
+    d = p[15]
+    m_w = p[16]
+    I_wa = p[17]
+    I_wt = p[18]
+    c0 = 2*m_w
+    c1 = c0 + m_c + m_f
+    c2 = c_y*m_c
+    c3 = f_y*m_f
+    c4 = c2 + c3
+    c5 = c_z*m_c
+    c6 = f_z*m_f
+    c7 = c5 + c6
+    c8 = c_x*m_c + f_x*m_f
+    c9 = c5*c_x + c6*f_x
+    c10 = (c_x)*(c_x)
+    c11 = (f_x)*(f_x)
+    c12 = I_ft + (c_z)*(c_z)*m_c + (f_z)*(f_z)*m_f
+    c13 = I_cx + c12
+    c14 = -I_cz - I_fa - c10*m_c - c11*m_f + c13
+    c15 = c10*m_c
+    c16 = c11*m_f
+    c17 = I_cy + 2*I_wa
+    return [c1, -c4, c7, c8, 2*c9, -c14, 2*I_wt + c0*(d)*(d) + c13 + (c_y)*(c_y)*m_c + (f_y)*(f_y)*m_f, c2*c_x + c3*f_x, -c2*c_z - c3*f_z, c12 + c15 + c16 + c17, I_fa, I_wa, c9, 2*c8, -2*c7, -c1*g, -4*c9, 2*c14, -I_cx + I_cz + I_fa + 2*c15 + 2*c16 + c17, -c4*g, c7*g, c8*g]
+
+
+GENERAL_MASS_CONSTANT = ((0, 0), (1, 1), (4, 0), (5, 5), (6, 6), (7, 5), (7, 7), (8, 5), (8, 8))
+GENERAL_MASS_VARYING = ((4, 1), (4, 4), (5, 0), (5, 4), (6, 4), (2, 5), (3, 1), (3, 4), (3, 5), (3, 6))
+
+
+def general_mass_constant(g):
+    g0 = g[0]
+    g1 = g[1]
+    g9 = g[9]
+    g10 = g[10]
+    g11 = g[11]
+    return [g0, g0, g1, g9, g10, g11, g11, g11, g11]
+
+
+def general_mass(st, ct, g):
+    g2 = g[2]
+    g3 = g[3]
+    g4 = g[4]
+    g5 = g[5]
+    g6 = g[6]
+    g7 = g[7]
+    g8 = g[8]
+    g10 = g[10]
+    g12 = g[12]
+    t0 = ct*g3 + g2*st
+    t1 = ct*st
+    t2 = (ct)*(ct)
+    t3 = ct*g2 - g3*st
+    return [t0, g4*t1 + g5*t2 + g6, t3, ct*g8 + g7*st, ct*g10, -t0, -t3, g12 - g4*t2 + g5*t1, -ct*g7 + g8*st, g10*st]
+
+
+def general_forcing(st, ct, u1, u2, u5, u6, u7, u8, u9, g):
+    g0 = g[0]
+    g1 = g[1]
+    g2 = g[2]
+    g3 = g[3]
+    g4 = g[4]
+    g5 = g[5]
+    g7 = g[7]
+    g8 = g[8]
+    g10 = g[10]
+    g11 = g[11]
+    g12 = g[12]
+    g13 = g[13]
+    g14 = g[14]
+    g15 = g[15]
+    g16 = g[16]
+    g17 = g[17]
+    g18 = g[18]
+    g19 = g[19]
+    g20 = g[20]
+    g21 = g[21]
+    t0 = u2*u5
+    t1 = (u5)*(u5)
+    t2 = (u6)*(u6)
+    t3 = ct*g3 + g2*st
+    t4 = g1*u5
+    t5 = ct*g2 - g3*st
+    t6 = u5*u6
+    t7 = g10*u7
+    t8 = t7*u6
+    t9 = u1*u5
+    t10 = ct*t6
+    return [g0*t0 + t3*(t1 + t2), u5*(-g0*u1 - t4 + u6*(ct*g14 + g13*st)), g15 + t2*t5, -ct*t8 + g11*u5*(u8 + u9) + g18*t6 + g19 + t10*(ct*g17 + g16*st) + t5*t9 + (t1 - t2)*(ct*g8 + g7*st), g4*t6 + st*t8 + t10*(ct*g16 - g17*st) - t2*(ct*g7 - g8*st) - t3*t9 + t4*u2, ct*g21 + ct*t1*(ct*g4 - g5*st) - g12*t1 + g20*st - st*t7*u5 + t0*t5, g10*st*t6, 0, 0]
 
 
