@@ -268,6 +268,16 @@ def _mass_slots(pairs):
 
 _MASS_CONSTANT = _mass_slots(dyn.GENERAL_MASS_CONSTANT)
 _MASS_VARYING = _mass_slots(dyn.GENERAL_MASS_VARYING)
+# The same slots flattened for one fancy-indexed write: target rows, columns, and the index of the
+# ``general_mass`` entry each takes (a mirrored entry appears twice).
+_MV = [(i, j, e) for e, (i, j, mirrored) in enumerate(_MASS_VARYING) for (i, j) in ([(i, j), (j, i)] if mirrored else [(i, j)])]
+_MV_ROWS, _MV_COLS, _MV_SRC = (np.array(c) for c in zip(*_MV))
+# f's entries that are not literal zeros on the wheel manifold (evaluated once, at θ = 0.3, unit speeds
+# and coefficients) and their rows.
+_FORCING_NONZERO = tuple(i for i, e in enumerate(dyn.general_forcing(np.sin(0.3), np.cos(0.3), *[1.0] * 7,
+                                                                     [1.0] * dyn.N_GENERAL_COEFFICIENTS))
+                         if not (type(e) is int and e == 0))          # the generated code's literal zeros
+_FORCING_ROWS = np.array([_POS[i] for i in _FORCING_NONZERO])
 
 
 def _put_mass(A, slots, entries):
@@ -389,10 +399,11 @@ def rhs_general(x, tau_cmd, stick, model: PlantModel, hold: Hold | None = None, 
         Aug = model.aug0.copy()
     b = np.zeros((n, m))
     # Dynamics rows:  M_FF u̇_F − J_tFᵀ λ = f_F + Q_F + τ,   M_CF u̇_F − J_NCᵀ N − J_tCᵀ λ = f_C + Q_C
-    _put_mass(Aug, _MASS_VARYING, dyn.general_mass(st, ct, kg))
-    for i, e in enumerate(dyn.general_forcing(st, ct, *sp.T, kg)):
-        if not _is_zero(e):
-            b[:, _POS[i]] = e
+    # (the θ-dependent entries of M, mirrored ones included, and f's nonzero entries, each in one
+    # fancy-indexed assignment)
+    Aug[:, _MV_ROWS, _MV_COLS] = np.array(dyn.general_mass(st, ct, kg))[_MV_SRC].T
+    fl = dyn.general_forcing(st, ct, *sp.T, kg)
+    b[:, _FORCING_ROWS] = np.array([fl[i] for i in _FORCING_NONZERO]).T
     if model.contact.hull:
         Qh, hullN = _hull_forces(theta, _u9(x), model.p, model.corners, model.mu, model.contact)
         b[:, :7] += Qh[:, _F]
