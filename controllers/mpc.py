@@ -36,6 +36,17 @@ min ½ zᵀ P_qp z + qᵀz, l ≤ A_qp z ≤ u (cost scaled by ½):
   x̃_0 is eliminated, so only the first nx rows of l = u change:  l = u = −A x̃_0.
 * ``CONDENSED``: z = [ũ_0..ũ_{N−1}, ε]; X̃ = Φ x̃_0 + Γ Ũ is substituted, so P_qp is
   dense, q = ΓᵀQ̄(Φ x̃_0 − r̄) and the bounds of every state row move with x̃_0.
+* ``PRESTABILISED`` (the default): the closed-loop paradigm (Rossiter, Kouvaritakis & Rice 1998;
+  Rossiter, *Model-Based Predictive Control*, 2003, ch. 6) with move blocking.  The inputs are
+  ũ_k = −K x̃_k + c_k with K the DARE gain, so x̃_{k+1} = (A − BK) x̃_k + B c_k, and the free
+  perturbation c is held constant over blocks of steps (``move_blocks``, default 1, 2, 4, 8, 15
+  for N = 30): z = [c̄_1..c̄_nc, ε].  Because the terminal cost is the DARE's, the unconstrained
+  optimum is c = 0 *exactly* (q = Gq x̃_0 with Gq = 0 up to rounding), for any blocking, so with
+  nothing active the first move is still the LQR's.  The input limits become general rows
+  (ũ_k is affine in x̃_0 and c̄), imposed at k = 0 and at the constrained steps 𝒦 (the same
+  stride as the state rows, :func:`prestabilised_input_steps`); the first move is
+  ũ_0 = −K x̃_0 + c̄_1 (``MpcQp.u0_feedback``).  n = nc nu + ns = 18, m = 66 for the
+  reference: a small, well-conditioned KKT system instead of the condensed 93 × 123 one.
 
 Which one is faster, and the OSQP settings, were chosen by measurement
 (``benchmarks/bench_mpc.py``; the numbers are in the README's "MPC" section).
@@ -43,7 +54,8 @@ Which one is faster, and the OSQP settings, were chosen by measurement
 Every step maps the measurement to the QP vectors by an affine map
 (q, l, u) = (q₀, l₀, u₀) + G x̃_0 (+ H r̄ for references), updates OSQP's vectors,
 warm-starts (``WarmStart.SHIFTED``: the last plan moved one stage on, the LQR on
-the new last stage, the usual receding-horizon warm start; after a reset or a
+the new last stage, the usual receding-horizon warm start; ``WarmStart.PREVIOUS``,
+the pre-stabilised default: OSQP's last iterate as it is; after a reset or a
 fallback: the LQR rollout from the measured state) and checks the solver status.  Anything
 but ``OSQP_SOLVED`` (``OSQP_SOLVED_INACCURATE`` only if allowed) — infeasible,
 iteration cap, time limit, non-finite numbers, an update error — hands the step
@@ -117,6 +129,11 @@ OSQP_SETTING_TYPES: dict[str, type] = {
 #: depend on the machine's load (and OSQP counts the setup time into the first solve's limit).
 #: The sparse QP is scaled differently: there rho = 0.1 hit the cap on every step and rho = 10
 #: converged best (median 15 iterations), so its default rho is 10 (``default_osqp_settings``).
+#: The pre-stabilised QP (the default formulation), same 5,000 states: a median of 1 iteration for
+#: every rho in 0.1-1; rho trades the post-push tail against the cold start (rho 0.3: tail max 68,
+#: cold start from 40° 203 iterations; 0.4: 84 and 150; 0.5: 103 and 118), so rho = 0.4 with
+#: max_iter = 200 (an iteration costs ~4 µs here against ~25 µs in the condensed QP, so 200 is less
+#: time than the condensed 100); check_dualgap off (with it on the tail needed ~15 % more iterations).
 DEFAULT_OSQP_SETTINGS: dict = {
     "rho": 0.1, "sigma": 1e-6, "alpha": 1.6, "eps_abs": 1e-3, "eps_rel": 1e-3,
     "max_iter": 100, "check_termination": 1, "adaptive_rho": 0, "polishing": False,

@@ -6,13 +6,15 @@ The problem: the reference vehicle linearised at the ordinary balancing point (p
 500 Hz ZOH, horizon N = 30, the vehicle's torque limits, wheel speeds within 95 % of the motor
 limit (hard), tilt within ±10° (soft), Bryson weights.
 
-The states: a closed-loop run of the MPC on the linear model from a 17° tilt with seeded random
+The states: a closed-loop run of the condensed MPC (the sequence of the earlier measurements) on
+the linear model from a 17° tilt with seeded random
 pushes on θ̇ and v every 0.5 s (numpy Generator, seed 1), so the constraints become active and
 inactive again.  Every controller is then timed over the same state sequence, each with its own
 warm start carried from step to step as it would be in the loop:
 
 * ours: ``LinearMpc.step`` (vector update, OSQP update + solve through osqp's Python API, status
-  check, shifted warm start), each formulation with its default settings;
+  check, warm start), each formulation with its default settings; "ours" in the ratio is the
+  default formulation (pre-stabilised);
 * baseline: the textbook sparse MPC (OSQP's documentation example: z = [x_0..x_N, u_0..u_{N−1}, ε],
   x_0 fixed by equality rows, OSQP's default settings), set up once, then ``update(l=, u=)`` and
   ``solve()`` per step, through the same Python API;
