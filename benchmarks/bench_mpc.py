@@ -28,7 +28,7 @@ def report(r) -> list[str]:
     lines = [f"MPC benchmark {r['date']}: {r['vehicle']}, horizon {r['horizon']}, {r['rate_hz']:.0f} Hz, "
              f"{r['steps']} closed-loop states, {r['cores']} cores (load {', '.join(f'{x:.1f}' for x in r['load_average'] or [])}), "
              f"osqp {r['osqp_version']}",
-             f"| solver | n, m | median µs | p99 µs | max µs | CPU median / p99 µs | OSQP median µs | iterations median / p99 / max | fallbacks |",
+             "| solver | n, m | median µs | p99 µs | max µs | CPU median / p99 µs | OSQP median µs | iterations median / p99 / max | fallbacks |",
              "|---|---|---|---|---|---|---|---|---|"]
     rows = [(f"ours, {k}", v) for k, v in r["ours"].items()] + [("textbook sparse, OSQP defaults", r["textbook_sparse"])]
     for name, v in rows:

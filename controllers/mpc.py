@@ -1136,13 +1136,6 @@ def _osqp_setup(qp: MpcQp, q, l, u, settings: Mapping) -> osqp.OSQP:
 _INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
-def _as_slice(rows: np.ndarray):
-    """A slice for a contiguous ascending index array (cheaper indexing), else the array."""
-    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
-        return slice(int(rows[0]), int(rows[0]) + rows.size)
-    return rows
-
-
 class _Result:
     """The last solve of a compiled OSQP solver, with the fields of osqp's results namespace that
     :func:`_finish` reads (x and y are copied out by OSQP on access)."""
@@ -1159,25 +1152,28 @@ _STATUS = {int(s): s for s in SolverStatus}
 
 def _finish(qp: MpcQp, x, res, accepted, *, solve_time=None, u_affine=None) -> MpcStep:
     """The step's result from a solve.  ``u_affine``: u_eq − F x̃_0 if the caller has it (F =
-    ``qp.u0_feedback``, or 0), so that the first move is u_affine + z[u0_index : u0_index + nu]."""
+    ``qp.u0_feedback``, or 0), so that the first move is u_affine + z[u0_index : u0_index + nu].
+
+    (Written for the control rate: each numpy call on these 3-vectors costs ~0.5 µs, so the clip
+    amount is taken in Python floats, and SolverStatus, an IntEnum, compares and hashes as its int.)
+    """
     c = qp.constraints
     info = res.info
-    status = _STATUS.get(info.status_val) or SolverStatus(info.status_val)
+    code = info.status_val
+    status = _STATUS[code] if code in _STATUS else SolverStatus(code)
     z = res.x
-    # z.sum(): one reduction instead of isfinite + all (a NaN or an inf makes the sum non-finite)
-    ok = status in accepted and z is not None and math.isfinite(z.sum())
-    it, t = int(info.iter), float(info.run_time if solve_time is None else solve_time)
-    if ok:
+    t = float(info.run_time if solve_time is None else solve_time)
+    # the sum of the floats: one pass instead of isfinite + all (a NaN or an inf makes it non-finite)
+    if code in accepted and z is not None and math.isfinite(sum(z.tolist())):
         if u_affine is None:
             u_mpc = qp.model.u_eq + qp.first_move(z, x - qp.model.x_eq)
         else:
             u_mpc = u_affine + z[qp.u0_index:qp.u0_index + qp.model.nu]
         u = np.minimum(np.maximum(u_mpc, c.u_min), c.u_max)
-        return MpcStep(u=u, status=status, fallback=False, iterations=it, solve_time=t,
-                       objective=float(info.obj_val), clip=float(abs(u - u_mpc).max()), z=z, y=res.y)
+        clip = max(map(abs, (u - u_mpc).tolist()))
+        return MpcStep(u, status, False, int(info.iter), t, float(info.obj_val), clip, z, res.y)
     u = saturated_lqr(x, qp.K, qp.model.x_eq, qp.model.u_eq, c.u_min, c.u_max)
-    return MpcStep(u=u, status=status, fallback=True, iterations=it, solve_time=t,
-                   objective=math.nan, clip=0.0, z=None, y=None)
+    return MpcStep(u, status, True, int(info.iter), t, math.nan, 0.0, None, None)
 
 
 def solve_mpc(qp: MpcQp, x, *, x_ref=None, osqp_settings: Mapping | None = None,
@@ -1313,7 +1309,7 @@ class LinearMpc:
         self._steps = 0
         self._solved = 0
         self._fallbacks = 0
-        self._by_status: dict[str, int] = {}
+        self._by_status: dict[SolverStatus, int] = {}
         self._max_clip = 0.0
         self._last_fallback = False
         self._cold_start()
@@ -1331,8 +1327,8 @@ class LinearMpc:
         if x.shape != self._x_shape:
             raise MpcError(f"x: expected shape ({qp.model.nx},), got {x.shape}")
         dx = x - qp.model.x_eq
-        # one reduction instead of isfinite + all: a NaN or an inf anywhere makes the sum non-finite
-        if not math.isfinite(dx.sum()) and not np.all(np.isfinite(x)):
+        # one sum instead of isfinite + all: a NaN or an inf anywhere makes the sum non-finite
+        if not math.isfinite(sum(dx.tolist())) and not np.all(np.isfinite(x)):
             raise MpcError("x: contains NaN or inf")
         v = self._v
         # [l; u; q; a] = c₀ + G x̃_0:  l = l0 + Gl x̃_0,  u = u0 + Gu x̃_0,  q = q0 + Gq x̃_0,  a = u_eq − F x̃_0
@@ -1394,8 +1390,9 @@ class LinearMpc:
                           objective=math.nan, clip=0.0, z=None, y=None)
         else:
             out = _finish(qp, x, res, self._accepted, u_affine=u_affine)
-        name = out.status.name
-        self._by_status[name] = self._by_status.get(name, 0) + 1
+        # counted by status (an IntEnum: hashed as its int); names in ``stats``
+        st = out.status
+        self._by_status[st] = self._by_status.get(st, 0) + 1
         if out.fallback:
             self._fallbacks += 1
             self._cold_start()
@@ -1403,20 +1400,21 @@ class LinearMpc:
             # solver that keeps failing does not flood the log at the control rate.
             if not self._last_fallback:
                 log.warning("MPC step %d: %s (%d iterations); saturated LQR used instead (fallback %d of %d steps)",
-                            self._steps, error or name, out.iterations, self._fallbacks, self._steps)
+                            self._steps, error or st.name, out.iterations, self._fallbacks, self._steps)
         elif self._last_fallback:
             log.info("MPC step %d: solved again after fallback (%d fallbacks in %d steps)",
                      self._steps, self._fallbacks, self._steps)
         self._last_fallback = out.fallback
         if not out.fallback:
             self._solved += 1
-            self._max_clip = max(self._max_clip, out.clip)
+            if out.clip > self._max_clip:
+                self._max_clip = out.clip
         return out
 
     @property
     def stats(self) -> MpcStats:
         return MpcStats(steps=self._steps, solved=self._solved, fallbacks=self._fallbacks,
-                        by_status=dict(self._by_status), max_clip=self._max_clip)
+                        by_status={k.name: v for k, v in self._by_status.items()}, max_clip=self._max_clip)
 
     # -- gain scheduling --------------------------------------------------------------------
     def set_operating_point(self, model: DiscreteLinearModel) -> None:
