@@ -49,14 +49,15 @@ class ControllerDesign:
 
 def schedule_models(vehicle, balance):
     """(Ω, A, B, K, S, u_eq) at the schedule's yaw-rate nodes, flywheel at the nominal speed."""
-    from plants.linearise import linearise, operating_point
+    from plants.linearise import balance_dynamics, linearise, operating_point
     sch = balance.schedule
     wf = vehicle.flywheel.nominal_speed
+    dyn = balance_dynamics(vehicle)           # the CasADi functions once, not twice per node
     rows = []
     for om in sch.yaw_rate:
         K, x_eq, u_eq = sch.gain(np.array([om]), np.array([wf]))
         S_ = sch.lyapunov(np.array([om]), np.array([wf]))[0]
-        lm = linearise(vehicle, operating_point(vehicle, float(om), wf), delay_samples=0)
+        lm = linearise(vehicle, operating_point(vehicle, float(om), wf, dynamics=dyn), delay_samples=0, dynamics=dyn)
         rows.append((float(om), np.asarray(lm.discrete.A), np.asarray(lm.discrete.B), K[0], S_, u_eq[0]))
     return rows
 
