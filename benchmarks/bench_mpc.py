@@ -38,7 +38,7 @@ def report(r) -> list[str]:
                      f"{_us(cpu['median_s']):.1f} / {_us(cpu['p99_s']):.1f} | "
                      f"{_us(v['osqp_run_time']['median_s']):.1f} | {v['iterations_median']:.0f} / {v['iterations_p99']:.0f} / "
                      f"{v['iterations_max']} | {v.get('fallbacks', 0)} |")
-    for key in ("c", "c_O3", "c_float", "c_condensed"):
+    for key in ("c", "c_O2", "c_float", "c_condensed"):
         c = r.get(key)
         if c and "wall" in c:
             w = c["wall"]

@@ -871,7 +871,7 @@ def _stage_blocks(qp: MpcQp):
         yb = [(0, nx), (N * nx, nu)] + ([(N * (nx + nu), nb), (N * (nx + nu) + S * nb, ns)] if S == N else [])
     elif qp.formulation is Formulation.PRESTABILISED:
         # c̄ is kept as it is (a block holds c over several steps, so it does not shift by a stage);
-        # the input rows are per step and shift
+        # the input rows shift by a stage when every step carries them (stride 1)
         zb = []
         n_in = qp.m - S * (nb + ns)                      # input rows (every step, or a subset)
         yb = ([(0, nu)] if n_in == N * nu else []) + ([(n_in, nb), (n_in + S * nb, ns)] if S == N else [])
@@ -945,7 +945,7 @@ class MpcSettings:
     soft_tilt_deg: float = 10.0                        #: deg, soft bound on |tilt|
     soft_penalty: float = 1e4                          #: cost per rad² of tilt-bound violation
     wheel_speed_fraction: float = 0.95                 #: hard wheel-speed bound, fraction of motors.wheel.speed_limit
-    constraint_stride: int = 3                         #: steps between predicted state constraints (design_mpc); measured
+    constraint_stride: int = 3                         #: steps between predicted state constraints (design_mpc; PRESTABILISED: input rows too); measured
     formulation: Formulation = Formulation.PRESTABILISED  #: chosen by measurement (README "MPC")
     #: PRESTABILISED: block lengths of c (steps, summing to horizon); None = default_move_blocks(horizon)
     move_blocks: tuple[int, ...] | None = None

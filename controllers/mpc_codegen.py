@@ -21,7 +21,7 @@
   Precision follows OSQP's ``OSQPFloat`` (``use_float`` at generation: ``precision="float"``).
   The time limit is not available in embedded code (no clock): the iteration cap is the budget.
 
-:func:`build_shared` compiles it with the system C compiler: OSQP's files with ``-std=c99 -O2``
+:func:`build_shared` compiles it with the system C compiler: OSQP's files with ``-std=c99 -O3``
 (their warnings are OSQP's), ours additionally with ``-Wall -Wextra -Werror``; :class:`CMpc` loads
 the library through ctypes with the ``reset``/``step`` protocol of ``LinearMpc``.
 
@@ -436,7 +436,13 @@ def _objects(exp: MpcExport, build: Path, opt: str, fpic: bool) -> list[Path]:
     return objs
 
 
-def build_shared(exp: MpcExport, out: Path | None = None, *, opt: str = "-O2") -> Path:
+#: Optimisation flag of the builds: -O3 was faster than -O2 in every one of 7 benchmark runs
+#: (median solve 4.6-5.2 µs vs 5.1-8.7 µs, README "MPC"); no -ffast-math, so IEEE results are
+#: the same (double C = Python to 1e-9 relative, tests/test_mpc_codegen.py).
+DEFAULT_OPT = "-O3"
+
+
+def build_shared(exp: MpcExport, out: Path | None = None, *, opt: str = DEFAULT_OPT) -> Path:
     """Compile the export into a shared library (returns its path)."""
     out = Path(out) if out is not None else exp.directory / f"lib{exp.prefix}mpc.so"
     objs = _objects(exp, exp.directory / "build_so", opt, True)
@@ -446,7 +452,7 @@ def build_shared(exp: MpcExport, out: Path | None = None, *, opt: str = "-O2") -
     return out
 
 
-def build_executable(exp: MpcExport, sources, out: Path, *, opt: str = "-O2") -> Path:
+def build_executable(exp: MpcExport, sources, out: Path, *, opt: str = DEFAULT_OPT) -> Path:
     """Compile the export with extra C files (e.g. a timing driver, ours: -Wall -Wextra -Werror)."""
     objs = _objects(exp, exp.directory / "build_exe", opt, False)
     cc = compiler()
@@ -533,7 +539,7 @@ class CMpc:
 
 
 def compile_mpc(mpc: LinearMpc, directory=None, *, precision: str = "double", prefix: str = "tiltup_mpc_",
-                opt: str = "-O2") -> CMpc:
+                opt: str = DEFAULT_OPT) -> CMpc:
     """Export, compile and load in one call (into ``directory``, or a new temporary one)."""
     d = Path(directory) if directory is not None else Path(tempfile.mkdtemp(prefix="tiltup_mpc_c_"))
     exp = export_mpc_c(mpc, d, precision=precision, prefix=prefix)

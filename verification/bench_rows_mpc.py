@@ -49,8 +49,8 @@ GOAL_MEDIAN_S = 50e-6
 GOAL_P99_S = 200e-6
 GOAL_C_S = 20e-6
 GOAL_RATIO = 7.0          #: textbook median / ours median, same run (issue 10, row 3)
-#: The C compile flag of the timed OSQP-generated code (measured against -O2: README "MPC")
-C_OPT = "-O2"
+#: The C compile flag of the timed OSQP-generated code: the export's default (controllers/mpc_codegen.py)
+C_OPT = None
 
 
 def balance_model(vehicle=VEHICLE, yaw_rate: float = 0.0):
@@ -238,9 +238,11 @@ int main(int argc, char **argv) {{
 """
 
 
-def time_c(mpc: M.LinearMpc, X, *, precision: str = "double", opt: str = "-O2") -> dict:
-    """Export the MPC to C, build a timing driver (ours: -Wall -Wextra -Werror), run it over X."""
+def time_c(mpc: M.LinearMpc, X, *, precision: str = "double", opt: str | None = None) -> dict:
+    """Export the MPC to C, build a timing driver (ours: -Wall -Wextra -Werror), run it over X
+    (``opt`` None: the export's default flag)."""
     from controllers import mpc_codegen as CG
+    opt = CG.DEFAULT_OPT if opt is None else opt
     with tempfile.TemporaryDirectory(prefix="tiltup_bench_mpc_") as tmp:
         tmp = Path(tmp)
         prefix = "tiltup_mpc_"
@@ -295,8 +297,8 @@ def run_benchmark(quick: bool = False, *, with_c: bool = True) -> dict:
     out["set_operating_point"] = time_set_operating_point(balance_mpc(model, M.Formulation(best)))
     if with_c:
         from controllers.mpc_codegen import CodegenError
-        cases = (("c", None, "double", "-O2"), ("c_O3", None, "double", "-O3"), ("c_float", None, "float", "-O2"),
-                 ("c_condensed", M.Formulation.CONDENSED, "double", "-O2"))
+        cases = (("c", None, "double", "-O3"), ("c_O2", None, "double", "-O2"), ("c_float", None, "float", "-O3"),
+                 ("c_condensed", M.Formulation.CONDENSED, "double", "-O3"))
         for key, form, prec, opt in cases:
             try:
                 out[key] = time_c(balance_mpc(model, form), X, precision=prec, opt=opt)
