@@ -51,7 +51,7 @@
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1e-09" />
-        <property name="worst_trial" value="0" />
+        <property name="worst_trial" value="52" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
     </testcase>
