@@ -34,10 +34,12 @@ def test_bench_quick_prints_every_registered_row(capsys):
     assert any("hull" in ln for ln in row1)
     assert all("trial-steps/s" in ln for ln in row1)
     assert "solve_ivp" in out and "filterpy" in out
-    # Row 2: the three batch sizes against solve_ivp, the python-control case and its like-for-like case.
+    # Row 2: the three batch sizes against solve_ivp, the python-control cases (at the control rate, C, and
+    # continuous, B) and their like-for-like cases.
     row2 = [re.split(r"\s{2,}", ln)[1] for ln in body if ln.split()[0] == "2"]
     for case in ("from lying: 1 trial", "from lying: 30 trials batched", "from lying: 100 trials batched",
-                 "100 trials vs python-control", "true state, balancing: 100 trials batched"):
+                 "100 trials vs python-control at the control rate", "100 trials vs python-control, continuous LQR",
+                 "true state, balancing: 100 trials batched vs C", "true state, balancing: 100 trials batched vs B"):
         assert any(c.endswith(case) for c in row2), (case, row2)
     assert "input_output_response" in out
     # Row 6: 2 workers against 1, and the two runs stored the same per-trial metrics (not a timing).
@@ -103,7 +105,8 @@ def test_bad_rows_argument_is_one_line_exit_2(capsys):
 
 def test_closed_loop_baselines_do_the_same_work():
     """Row 2's baselines simulate the same system: the solve_ivp plant block in the same loop follows
-    the RK4 plant block, and python-control's nlsys closed loop follows the batched true-state LQR."""
+    the RK4 plant block, and python-control's nlsys closed loop (continuous, B, and at the control rate, C)
+    follows the batched true-state LQR."""
     from controllers.supervisor import Mode
     from plants import state as S
     from verification import bench_rows_loop as L
@@ -124,6 +127,10 @@ def test_closed_loop_baselines_do_the_same_work():
     _, _, th_o = L._ours_true_state_lqr(design, 2, 0.2, 1)
     assert calls > 0 and abs(th_b - L.THETA_START) > 0.02          # it moved: the LQR pulled θ in
     np.testing.assert_allclose(th_o, th_b, atol=2e-4)
+    # baseline C (python-control, command held per 2 ms period) is the same sampled-data loop as that case
+    _, _, th_c, calls_c = L._baseline_c(design, 0.2)
+    assert calls_c > 0
+    np.testing.assert_allclose(th_o, th_c, atol=1e-6)
 
 
 def test_campaign_row_compares_metrics_per_trial():

@@ -34,6 +34,13 @@ like-for-like case beside it times our batched :class:`plants.multibody.Plant` w
 saturated LQR on the true state, held over each 2 ms period (the firmware's zero-order hold),
 from the same start.
 
+*Baseline C* is the same sampled-data loop written with python-control: the plant (same ``rhs``,
+plus s = ∫v dt) as a ``control.nlsys`` with the three torques as inputs, and per 2 ms control period
+one ``input_output_response`` call over [t, t + T] with the command held (zero-order hold), then the
+discrete saturated LQR on the true state sampled at t + T: the firmware's loop at the control rate,
+python-control's default RK45 tolerances.  Its like-for-like case is the same batched
+``Plant`` + saturated LQR as for B; tests/test_bench.py checks that C and that case end at the same θ.
+
 Row 6: a campaign end to end with 1 and 2 workers
 -------------------------------------------------
 :func:`verification.runner.run_campaign` on the built-in ``quick`` campaign as shipped (the real
@@ -282,6 +289,39 @@ def _baseline_b(design, duration: float, solve_ivp_kwargs=None):
     return wall / periods, cpu / periods, float(resp.states[S.THETA, -1]), calls[0]
 
 
+def _baseline_c(design, duration: float):
+    """python-control at the control rate: per 2 ms period one ``input_output_response`` of the plant
+    nlsys with the command held, then the saturated LQR on the sampled true state; one trial.
+
+    Returns (wall, cpu) s per control period simulated, final θ rad, rhs calls.
+    """
+    import control as ct
+    from plants import state as S
+    from plants.multibody import PlantModel, rhs
+    K, x_eq, u_eq, u_max = _lqr_at_nominal(design)
+    model = PlantModel.from_vehicle(design.vehicle, 1)
+    stick = np.ones((1, 2), bool)
+    calls = [0]
+
+    def update(_t, z, u, _params):
+        calls[0] += 1
+        xd = rhs(z[None, :S.NX], np.asarray(u, float)[None], stick, model)[0][0]
+        return np.append(xd, z[S.V])     # ṡ = v
+
+    plant = ct.nlsys(update, None, inputs=3, states=S.NX + 1, outputs=S.NX + 1, name="tiltup_plant")
+    T = design.vehicle.control_period
+    steps = int(round(duration / T))
+    z = np.append(_balancing_start(design), 0.0)
+    w0, c0 = WALL(), CPU()
+    for k in range(steps):
+        # u = sat(u_eq − K (x_b − x_eq)) on the sampled state, held over [kT, (k + 1) T]
+        tau = np.clip(u_eq - K @ (_balance_state(z[None, :S.NX], z[S.NX:])[0] - x_eq), -u_max, u_max)
+        resp = ct.input_output_response(plant, [k * T, (k + 1) * T], np.column_stack([tau, tau]), z)
+        z = resp.states[:, -1]
+    cpu, wall = CPU() - c0, WALL() - w0
+    return wall / steps, cpu / steps, float(z[S.THETA]), calls[0]
+
+
 def _ours_true_state_lqr(design, n: int, duration: float, repeats: int):
     """Like-for-like with baseline B: batched Plant + the same saturated LQR on the true state,
     held over each 2 ms period.  (wall, cpu) samples s per trial-period, final θ (n,)."""
@@ -334,7 +374,7 @@ def closed_loop_row(quick: bool) -> list[BenchRow]:
     a_steps = a_log.t.size
     name_a = (f"A: the same loop (sensors, estimator, supervisor, LQR; one trial) with scipy solve_ivp RK45 "
               f"rtol {RTOL:g} atol {ATOL:g} per 2 ms period, {dur_a:g} s simulated, "
-              f"{a_nfev / a_steps:.1f} rhs calls per period (ours: 16 + 2)")
+              f"{a_nfev / a_steps:.1f} rhs calls per period (ours: 16 + 1, the other IMU sample reuses an RK4 stage)")
     rows, ours_at = [], {}
     for n in sizes:
         w, c, log = _ours_closed_loop(design, n, dur, repeats[n])
@@ -357,12 +397,17 @@ def closed_loop_row(quick: bool) -> list[BenchRow]:
                              per="trial-period", ours=ours_at[n][0], baseline=base_a, baseline_name=name_a,
                              goal=goal, met=met, ours_cpu_median=ours_at[n][1], baseline_cpu_median=a_cpu,
                              rate_unit=RATE_UNIT, note=note))
-    # baseline B: python-control on the same plant, balance only, true state
+    # baselines B and C: python-control on the same plant, balance only, true state
     b_wall, b_cpu, b_theta, b_calls = _baseline_b(design, dur_b)
+    c_wall, c_cpu, c_theta, c_calls = _baseline_c(design, dur_b)
     per_period = dur_b / design.vehicle.control_period
     name_b = (f"B: python-control {_control_version()} input_output_response of an nlsys (same rhs + saturated "
               f"LQR on the true state, continuous time, RK45, default tolerances), balancing from θ = 3°, "
               f"{dur_b:g} s simulated, {b_calls / per_period:.1f} rhs calls per 2 ms")
+    name_c = (f"C: python-control {_control_version()} at the control rate: per 2 ms period one input_output_response "
+              f"of the plant nlsys (same rhs) with the command held, then the saturated LQR on the sampled true "
+              f"state (RK45, default tolerances), balancing from θ = 3°, {dur_b:g} s simulated, "
+              f"{c_calls / per_period:.1f} rhs calls per period")
     tight = ""
     if not quick:
         _, t_cpu, _, t_calls = _baseline_b(design, dur_b, {"rtol": RTOL, "atol": ATOL})
@@ -370,26 +415,35 @@ def closed_loop_row(quick: bool) -> list[BenchRow]:
                  f"period, {t_calls / per_period:.1f} rhs calls per 2 ms")
     n = sizes[-1]
     ours_s, ours_c, _ = ours_at[n]
-    rows.append(BenchRow(row=2, name=f"closed loop, LQR, from lying: {n} trials vs python-control",
+    goal = f">= {ROW2_GOAL:g}x per trial (CPU)"
+    rows.append(BenchRow(row=2, name=f"closed loop, LQR, from lying: {n} trials vs python-control at the control rate",
+                         per="trial-period", ours=ours_s, baseline=Stats.of([c_wall]), baseline_name=name_c,
+                         goal=goal, met=bool(c_cpu / ours_c >= ROW2_GOAL),
+                         ours_cpu_median=ours_c, baseline_cpu_median=c_cpu, rate_unit=RATE_UNIT,
+                         note="C does much less work than ours (no sensors, estimator, supervisor, tilt-up or hull "
+                              "contact): conservative ratio; like-for-like below"))
+    rows.append(BenchRow(row=2, name=f"closed loop, LQR, from lying: {n} trials vs python-control, continuous LQR",
                          per="trial-period", ours=ours_s, baseline=Stats.of([b_wall]), baseline_name=name_b,
-                         goal=f">= {ROW2_GOAL:g}x per trial (CPU)", met=bool(b_cpu / ours_c >= ROW2_GOAL),
+                         goal="(indicative)", met=None,
                          ours_cpu_median=ours_c, baseline_cpu_median=b_cpu, rate_unit=RATE_UNIT,
-                         note="baseline B does much less work than ours (no sensors, estimator, supervisor, "
-                              "tilt-up or hull contact, looser tolerances): conservative ratio; like-for-like "
-                              "in the next case" + tight))
+                         note="B is not the loop at the control rate: a continuous-time LQR, so the adaptive RK45 "
+                              "spans several 2 ms periods per step; it also does much less work than ours" + tight))
     for m, reps in ((100, 1 if quick else 3), (1000, 0 if quick else 1)):
         if not reps:
             continue
         w, c, th = _ours_true_state_lqr(design, m, dur_b, reps)
         cm = float(np.median(c))
-        goal = f">= {ROW2_GOAL:g}x per trial (CPU)" if m == 100 else ""
-        rows.append(BenchRow(row=2, name=f"plant + saturated LQR on the true state, balancing: {m:,} trials batched",
-                             per="trial-period", ours=Stats.of(w), baseline=Stats.of([b_wall]), baseline_name=name_b,
-                             goal=goal, met=bool(b_cpu / cm >= ROW2_GOAL) if goal else None,
-                             ours_cpu_median=cm, baseline_cpu_median=b_cpu, rate_unit=RATE_UNIT,
-                             note=f"the same work as baseline B (ours holds u over 2 ms, B is continuous); final θ "
-                                  f"{math.degrees(float(np.median(th))):.3f}° (ours, median) / "
-                                  f"{math.degrees(b_theta):.3f}° (B) after {dur_b:g} s"))
+        for base, bw, bc, bth, bname in (("C", c_wall, c_cpu, c_theta, name_c), ("B", b_wall, b_cpu, b_theta, name_b)):
+            g = goal if (m == 100 and base == "C") else ("(indicative)" if base == "B" else "")
+            hold = "both hold u over 2 ms" if base == "C" else "ours holds u over 2 ms, B is continuous"
+            rows.append(BenchRow(row=2, name=f"plant + saturated LQR on the true state, balancing: {m:,} trials batched "
+                                             f"vs {base}",
+                                 per="trial-period", ours=Stats.of(w), baseline=Stats.of([bw]), baseline_name=bname,
+                                 goal=g, met=bool(bc / cm >= ROW2_GOAL) if g == goal else None,
+                                 ours_cpu_median=cm, baseline_cpu_median=bc, rate_unit=RATE_UNIT,
+                                 note=f"the same work as baseline {base} ({hold}); final θ "
+                                      f"{math.degrees(float(np.median(th))):.5f}° (ours, median) / "
+                                      f"{math.degrees(bth):.5f}° ({base}) after {dur_b:g} s"))
     return rows
 
 
