@@ -51,7 +51,7 @@
         <property name="applicable" value="993" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1e-09" />
-        <property name="worst_trial" value="843" />
+        <property name="worst_trial" value="22" />
         <property name="failure_rate_upper" value="0.00299125" />
       </properties>
     </testcase>
