@@ -31,10 +31,7 @@ Optional speed servos: τ = K (ω_set − ω) before the limits.
 Two evaluation paths give the same ẋ and Aux to rounding (tests/test_multibody.py): the general
 one above (any contact mode, holds; the reference) and, when every trial rolls without a hold, the
 rolling fast path at the end of this module (generated polynomial in sin θ, cos θ and the speeds
-with per-model coefficients κ, a 3×3 LDLᵀ, no per-trial matrices; see plants/derive.py).  The
-general path's M and f are generated the same way (``general_*``, per-model coefficients κ_g), and
-the θ-independent part of its matrix is the model's template ``aug0``; tests/test_multibody.py
-checks its solution against the equations rebuilt from the plain Kane M(θ) and f.
+with per-model coefficients κ, a 3×3 LDLᵀ, no per-trial matrices; see plants/derive.py).
 
 Integrator: classic RK4 at a fixed step ``dt`` (default 0.5 ms, four substeps of the 2 ms control
 period); the contact modes are frozen within a step.  On the fast path the step runs on the
