@@ -67,6 +67,32 @@ def test_dask_local_cluster_equals_local(toy_campaign, tmp_path):
     assert remote == local
 
 
+def test_context_is_prepared_once_where_the_campaign_starts(toy_campaign, tmp_path):
+    """A trial function's ``prepare`` runs in the calling process, and every chunk, inline, in the process
+    pool or on a Dask cluster, receives its result (the controller design in verification/trial.py);
+    the stored trials are otherwise the same as without a context."""
+    c = load_campaign(toy_campaign(trials=9, batch=4))
+    fn = "verification.testing:toy_with_context"
+    _, plain = _run(c, tmp_path / "plain.sqlite", workers=1)
+    runs = {"inline": dict(workers=1), "pool": dict(workers=2)}
+    distributed = pytest.importorskip("distributed")
+    for name, kw in runs.items():
+        _run(c, tmp_path / f"{name}.sqlite", fn=fn, **kw)
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cl:
+        _run(c, tmp_path / "dask.sqlite", fn=fn, scheduler=cl.scheduler_address)
+    for name in (*runs, "dask"):
+        with TrialStore(tmp_path / f"{name}.sqlite", fingerprint="toy") as st:
+            trials = {t.index: t for t in st.trials()}
+        assert len(trials) == 9
+        assert {t.metrics["context_pid"] for t in trials.values()} == {float(os.getpid())}, name
+    with TrialStore(tmp_path / "plain.sqlite", fingerprint="toy") as st:
+        ref = {t.index: t for t in st.trials()}
+    for i, t in trials.items():
+        m = dict(t.metrics)
+        del m["context_pid"]
+        assert m == ref[i].metrics and t.margins == ref[i].margins
+
+
 def test_resume_runs_only_missing_trials(toy_campaign, tmp_path):
     c = load_campaign(toy_campaign(trials=20, batch=6))
     _, full = _run(c, tmp_path / "full.sqlite", workers=1)

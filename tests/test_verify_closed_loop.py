@@ -173,3 +173,15 @@ def test_reference_passes_a_1000_trial_default_campaign(tmp_path):
     assert (tmp_path / "summary.json").exists(), (r.returncode, r.stderr[-2000:])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert r.returncode == 0, (summary["requirements"], summary["failing_seeds"])
+
+
+def test_a_design_for_another_vehicle_is_refused(campaign_file):
+    """The runner ships the controller design to the chunks (simulate_trials' context): a design of
+    another vehicle than the campaign's is bad input, not a silently different controller."""
+    from types import SimpleNamespace
+    from plants.checks import InputError
+    from plants.vehicle import load_vehicle
+    from verification.trial import simulate_trials
+    c = load_campaign(campaign_file)
+    with pytest.raises(InputError, match="paper-prototype"):
+        simulate_trials(c, [TrialSpec(0, c.seed)], context=SimpleNamespace(vehicle=load_vehicle("paper-prototype")))

@@ -47,8 +47,10 @@ Row 6: a campaign end to end with 1 and 2 workers
 closed-loop trial function, its uncertainty and requirements, 60 trials × 12 s, batch 30: two
 chunks, one per worker), into a fresh temporary store per run.  Each run is a fresh spawned
 process, as ``tiltup verify`` is, timed from its start to its exit, so both pay the imports and
-the controller design, which is done once per process (≈ 4 s CPU): the 2-worker run pays it in
-each pool worker, the 1-worker run once (timed separately, inline).  Speed-up = T₁ / T₂ (wall),
+the controller design (≈ 2 s), done once per campaign where it starts (the trial function's
+context, verification/runner.py): the 2-worker run designs in the parent while the pool workers
+start and import, then ships the design to them; the 1-worker run designs inline (timed
+separately).  Speed-up = T₁ / T₂ (wall),
 with the load average at each start and the CPU time of all processes beside it; the two stores'
 per-trial metrics are compared for equality (trial i depends only on its own stream and its
 chunk, never on the worker).  ``--quick`` runs 4 trials × 2 s with the toy trial function
@@ -466,8 +468,9 @@ def _campaign(trials: int, duration: float, batch: int):
 def _campaign_process(workers: int, trials: int, duration: float, batch: int, db: str, trial_fn: str) -> dict:
     """Run in a fresh (spawned) process: run_campaign into the store ``db``; wall times and the rows.
 
-    With 1 worker the run is inline, so the controller design is timed first (the trial function
-    then finds it in this process's cache); with 2 the pool workers each design it inside the run.
+    With 1 worker the run is inline, so the controller design is timed first (the runner's
+    ``prepare`` then finds it in this process's cache); with 2 the parent designs it inside the run,
+    while the pool workers start, and ships it to them.
     """
     from plants.vehicle import load_vehicle
     from .campaign import DEFAULT_TRIAL_FN, fingerprint
@@ -574,7 +577,7 @@ def campaign_row(quick: bool) -> BenchRow:
     speedup = one["wall_s"] / two["wall_s"]
     work = trials * duration                       # trial-seconds simulated
     design = (f"run_campaign {one['run_s']:.1f} s + design {one['design_s']:.1f} s inline / {two['run_s']:.1f} s "
-              f"with the pool (each worker designs the controller again)" if fn == DEFAULT_TRIAL_FN
+              f"with the pool (designed in the parent while the workers start, shipped to them)" if fn == DEFAULT_TRIAL_FN
               else f"trial function {fn} (no physics)")
     note = (f"{trials} trials x {duration:g} s, batch {batch} ({-(-trials // batch)} chunks); wall {one['wall_s']:.1f} s "
             f"/ {two['wall_s']:.1f} s (1 / 2 workers, fresh process to exit); per-trial metrics "
@@ -613,7 +616,7 @@ def campaign_1000_row(quick: bool) -> BenchRow:
     work = trials * duration
     met = bool(ours["wall_s"] < ROW7_GOAL_S) if not quick else None
     note = (f"{trials} trials x {duration:g} s, batch {batch}, 2 workers: wall {ours['wall_s']:.1f} s (fresh process "
-            f"to exit, design in each worker included), CPU {ours['cpu_s']:.1f} s, {ours['passed']}/{trials} passed, "
+            f"to exit, the design included), CPU {ours['cpu_s']:.1f} s, {ours['passed']}/{trials} passed, "
             f"load average {ours['load']:.1f} at the start; baseline: the solve_ivp loop on {sample} trial(s) of "
             f"{dur_b:g} s, {np.median(walls) * 1e3:.2f} ms wall / {np.median(cpus) * 1e3:.2f} ms CPU per period, "
             f"i.e. {base_wall:.0f} s wall for {trials} trials on 2 cores ({base_cpu:.0f} s CPU)")

@@ -105,11 +105,28 @@ def plan_chunks(trials: int, batch: int, done=()) -> list[list[int]]:
     return [chunks[c] for c in sorted(chunks)]
 
 
-def run_chunk(trial_fn, campaign: Campaign, indices: list[int]) -> list[TrialResult]:
+def prepare_context(trial_fn, campaign: Campaign):
+    """The trial function's context for ``campaign``: ``trial_fn.prepare(campaign)`` if it has one, else None.
+
+    A trial function may carry a ``prepare`` attribute: work that every chunk needs and that does not
+    depend on the trials (the controller design of verification/trial.py).  The runner calls it once
+    where the campaign starts and passes the result to every chunk as ``context=``, instead of each
+    worker process doing it again; the result must be picklable and must not depend on where it runs.
+    """
+    prepare = getattr(resolve_trial_fn(trial_fn), "prepare", None)
+    return None if prepare is None else prepare(campaign)
+
+
+def _import_trial_fn(trial_fn) -> None:
+    """Pool warm-up: import the trial function's modules while the parent prepares the context."""
+    resolve_trial_fn(trial_fn)
+
+
+def run_chunk(trial_fn, campaign: Campaign, indices: list[int], context=None) -> list[TrialResult]:
     """Simulate one chunk (runs in a worker).  Checks the trial function's side of the contract."""
     fn = resolve_trial_fn(trial_fn)
     specs = [TrialSpec(index=int(i), root_seed=campaign.seed) for i in indices]
-    results = list(fn(campaign, specs))
+    results = list(fn(campaign, specs) if context is None else fn(campaign, specs, context=context))
     if len(results) != len(specs):
         raise TrialFunctionError(f"{trial_fn_name(trial_fn)}: returned {len(results)} results for {len(specs)} trials")
     for spec, res in zip(specs, results):
@@ -170,12 +187,18 @@ def run_campaign(campaign: Campaign, trial_fn, *, store: TrialStore, workers: in
         if not chunks:
             pass
         elif backend is Backend.INLINE:
+            context = prepare_context(ref, campaign)
             for idx in chunks:
-                finish(run_chunk(ref, campaign, idx))
+                finish(run_chunk(ref, campaign, idx, context))
         elif backend is Backend.PROCESS:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=nworkers, mp_context=ctx) as pool:
-                pending = {pool.submit(run_chunk, ref, campaign, idx) for idx in chunks}
+                # The workers start and import while this process prepares the context.
+                warm = [pool.submit(_import_trial_fn, ref) for _ in range(nworkers)]
+                context = prepare_context(ref, campaign)
+                for fut in warm:
+                    fut.result()
+                pending = {pool.submit(run_chunk, ref, campaign, idx, context) for idx in chunks}
                 try:
                     while pending:
                         finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -202,7 +225,10 @@ def _run_dask(scheduler, ref, campaign, chunks, finish) -> int:
         raise InputError(f"--scheduler {scheduler!r}: cannot connect: {exc}") from None
     try:
         nworkers = len(client.scheduler_info().get("workers", {}))
-        futures = [client.submit(run_chunk, ref, campaign, idx, pure=False) for idx in chunks]
+        context = prepare_context(ref, campaign)
+        if context is not None:
+            context = client.scatter(context, broadcast=True)   # sent once per worker, not once per chunk
+        futures = [client.submit(run_chunk, ref, campaign, idx, context, pure=False) for idx in chunks]
         try:
             for fut in as_completed(futures):
                 finish(fut.result())

@@ -27,13 +27,14 @@ from the trial's noise stream, so a replay must reuse the stream to agree).
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
 
 from .campaign import Campaign, TrialResult, TrialSpec, draw_trial, nominal_parameters
 
-__all__ = ["toy_oscillator", "toy_bowl", "BOWL_CENTRE", "BOWL_WORST_MARGIN", "raises_on_trial"]
+__all__ = ["toy_oscillator", "toy_with_context", "toy_bowl", "BOWL_CENTRE", "BOWL_WORST_MARGIN", "raises_on_trial"]
 
 _DT = 0.01   # s, toy integration step
 
@@ -126,6 +127,23 @@ def toy_oscillator(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialResu
     if sleep:
         time.sleep(sleep * b)
     return results
+
+
+def toy_with_context(campaign: Campaign, specs: list[TrialSpec], context=None) -> list[TrialResult]:
+    """:func:`toy_oscillator` with the runner's context protocol (``toy_with_context.prepare``): the extra
+    metric ``context_pid`` is the id of the process where the context was prepared (−1 without one)."""
+    results = toy_oscillator(campaign, specs)
+    pid = -1.0 if context is None else float(context["pid"])
+    for r in results:
+        r.metrics["context_pid"] = pid
+    return results
+
+
+def _prepare_toy(campaign: Campaign) -> dict:
+    return {"pid": os.getpid(), "campaign": campaign.name}
+
+
+toy_with_context.prepare = _prepare_toy
 
 
 #: where toy_bowl is worst: (push.impulse N s, ground.friction), and its tilt_bound margin there (noise aside)

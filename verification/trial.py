@@ -18,6 +18,10 @@ firmware would be.  Knobs:
 ``handover_rule`` ("lyapunov" | "angle"), ``series_every`` (store every k-th control step, default 10),
 and ``"supervisor.<field>"`` for any field of controllers.supervisor.SupervisorSettings (SI units),
 e.g. ``"supervisor.switch_angle" = 0.52`` to verify a deliberately different supervisor.
+
+The controller design is the trial function's *context* (verification/runner.py): ``prepare(campaign)``
+designs it once, where the campaign starts, and every chunk receives it, so a pool worker does not
+design it again; a chunk called without it designs it itself (the same, deterministic design).
 """
 from __future__ import annotations
 
@@ -33,14 +37,23 @@ from .closed_loop import LoopSettings, Push
 from .metrics import trial_metrics
 from .system import ControllerKind, build_system, controller_design
 
-__all__ = ["simulate_trials", "run_trials", "TrialRun"]
+__all__ = ["simulate_trials", "prepare_trials", "run_trials", "TrialRun"]
 
 _SERIES = ("theta", "theta_hat", "yaw_rate", "mode", "tau_left", "tau_right", "tau_flywheel")
 
 
-def simulate_trials(campaign: Campaign, specs: list[TrialSpec]) -> list[TrialResult]:
-    run = run_trials(campaign, specs)
+def simulate_trials(campaign: Campaign, specs: list[TrialSpec], context=None) -> list[TrialResult]:
+    """The results of ``specs``; ``context``: the controller design from :func:`prepare_trials` (None: design here)."""
+    run = run_trials(campaign, specs, design=context)
     return run.results
+
+
+def prepare_trials(campaign: Campaign):
+    """The context of :func:`simulate_trials`: the controller design of the campaign's nominal vehicle."""
+    return controller_design(load_vehicle(campaign.vehicle))
+
+
+simulate_trials.prepare = prepare_trials     # the runner's context protocol (verification/runner.py)
 
 
 class TrialRun:
@@ -50,11 +63,17 @@ class TrialRun:
         self.log, self.results, self.vehicles, self.supervisor = log, results, vehicles, supervisor
 
 
-def run_trials(campaign: Campaign, specs: list[TrialSpec], *, supervisor: SupervisorSettings | None = None) -> TrialRun:
-    """Simulate ``specs`` of ``campaign`` in one batch (``supervisor`` overrides the campaign's settings)."""
+def run_trials(campaign: Campaign, specs: list[TrialSpec], *, supervisor: SupervisorSettings | None = None,
+               design=None) -> TrialRun:
+    """Simulate ``specs`` of ``campaign`` in one batch (``supervisor`` overrides the campaign's settings;
+    ``design``: the controller design of the campaign's vehicle, designed here if None)."""
     base = load_vehicle(campaign.vehicle)
     opts = campaign.options
-    design = controller_design(base)
+    if design is None:
+        design = controller_design(base)
+    elif getattr(design, "vehicle", None) != base:
+        raise InputError(f"{campaign.source}: the controller design given is for vehicle "
+                         f"{getattr(getattr(design, 'vehicle', None), 'name', None)!r}, not the campaign's {base.name!r}")
     nominal = nominal_parameters(campaign, base)
     n = len(specs)
     params, rngs, vehicles, knobs = [], [], [], []
