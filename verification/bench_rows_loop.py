@@ -259,6 +259,28 @@ def _balancing_start(design):
     return rolling_state(v, theta=THETA_START, flywheel_speed=v.flywheel.nominal_speed)
 
 
+def _plant_with_position(design):
+    """ż(z, τ) of one trial for baselines B and C: z = (x (13), s), the plant's ``rhs`` (both wheels
+    rolling) and ṡ = v; returns it and a one-element list counting the rhs calls."""
+    from plants import state as S
+    from plants.multibody import PlantModel, rhs
+    model = PlantModel.from_vehicle(design.vehicle, 1)
+    stick = np.ones((1, 2), bool)
+    calls = [0]
+
+    def zdot(z, tau):
+        calls[0] += 1
+        xd = rhs(z[None, :S.NX], tau[None], stick, model)[0][0]
+        return np.append(xd, z[S.V])     # ṡ = v
+    return zdot, calls
+
+
+def _saturated_lqr(z, K, x_eq, u_eq, u_max):
+    """u = sat(u_eq − K (x_b − x_eq)) at z = (x (13), s)."""
+    from plants import state as S
+    return np.clip(u_eq - K @ (_balance_state(z[None, :S.NX], z[S.NX:])[0] - x_eq), -u_max, u_max)
+
+
 def _baseline_b(design, duration: float, solve_ivp_kwargs=None):
     """python-control nlsys closed loop (plant + saturated LQR on the true state), one trial.
 
@@ -267,19 +289,12 @@ def _baseline_b(design, duration: float, solve_ivp_kwargs=None):
     """
     import control as ct
     from plants import state as S
-    from plants.multibody import PlantModel, rhs
     K, x_eq, u_eq, u_max = _lqr_at_nominal(design)
-    model = PlantModel.from_vehicle(design.vehicle, 1)
-    stick = np.ones((1, 2), bool)
-    calls = [0]
+    zdot, calls = _plant_with_position(design)
 
     def update(_t, z, _u, _params):
-        x, s = z[:S.NX], z[S.NX]
         # u = sat(u_eq − K (x_b − x_eq))
-        tau = np.clip(u_eq - K @ (_balance_state(x[None], np.array([s]))[0] - x_eq), -u_max, u_max)
-        calls[0] += 1
-        xd = rhs(x[None], tau[None], stick, model)[0][0]
-        return np.append(xd, x[S.V])     # ṡ = v
+        return zdot(z, _saturated_lqr(z, K, x_eq, u_eq, u_max))
 
     sys_cl = ct.nlsys(update, None, inputs=0, states=S.NX + 1, outputs=S.NX + 1, name="tiltup_lqr")
     z0 = np.append(_balancing_start(design), 0.0)
@@ -299,25 +314,17 @@ def _baseline_c(design, duration: float):
     """
     import control as ct
     from plants import state as S
-    from plants.multibody import PlantModel, rhs
     K, x_eq, u_eq, u_max = _lqr_at_nominal(design)
-    model = PlantModel.from_vehicle(design.vehicle, 1)
-    stick = np.ones((1, 2), bool)
-    calls = [0]
-
-    def update(_t, z, u, _params):
-        calls[0] += 1
-        xd = rhs(z[None, :S.NX], np.asarray(u, float)[None], stick, model)[0][0]
-        return np.append(xd, z[S.V])     # ṡ = v
-
-    plant = ct.nlsys(update, None, inputs=3, states=S.NX + 1, outputs=S.NX + 1, name="tiltup_plant")
+    zdot, calls = _plant_with_position(design)
+    plant = ct.nlsys(lambda _t, z, u, _params: zdot(z, np.asarray(u, float)), None, inputs=3, states=S.NX + 1,
+                     outputs=S.NX + 1, name="tiltup_plant")
     T = design.vehicle.control_period
     steps = int(round(duration / T))
     z = np.append(_balancing_start(design), 0.0)
     w0, c0 = WALL(), CPU()
     for k in range(steps):
         # u = sat(u_eq − K (x_b − x_eq)) on the sampled state, held over [kT, (k + 1) T]
-        tau = np.clip(u_eq - K @ (_balance_state(z[None, :S.NX], z[S.NX:])[0] - x_eq), -u_max, u_max)
+        tau = _saturated_lqr(z, K, x_eq, u_eq, u_max)
         resp = ct.input_output_response(plant, [k * T, (k + 1) * T], np.column_stack([tau, tau]), z)
         z = resp.states[:, -1]
     cpu, wall = CPU() - c0, WALL() - w0
