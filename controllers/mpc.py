@@ -675,6 +675,18 @@ def prediction_matrices(A, B, N):
     return Phi, Gam
 
 
+def _dense_hessian(H, cons, rho, n) -> sp.csc_matrix:
+    """P (upper triangle, CSC) of a QP whose first variables have the dense Hessian ``H`` (symmetrised
+    here) and whose last ``cons.n_soft`` are the slacks, with the diagonal soft penalty ρ·w."""
+    H = 0.5 * (H + H.T)
+    Pt = _Triplets()
+    Pt.block(0, 0, H, upper=True)
+    ns = cons.n_soft
+    if ns:
+        Pt.block(n - ns, n - ns, rho * np.diag(cons.soft_weight), keep_zeros=False, upper=True)
+    return Pt.csc((n, n))
+
+
 def _build_condensed(model, cons, Q, R, PN, N, rho, stages):
     nx, nu, nb, ns = model.nx, model.nu, cons.n_bound, cons.n_soft
     Phi, Gam = prediction_matrices(model.A, model.B, N)
@@ -684,12 +696,7 @@ def _build_condensed(model, cons, Q, R, PN, N, rho, stages):
     n = nU + nE
     # H = ΓᵀQ̄Γ + R̄ ;  q_U = ΓᵀQ̄(Φ x̃_0 − r̄)
     H = Gam.T @ Qbar @ Gam + Rbar
-    H = 0.5 * (H + H.T)
-    Pt = _Triplets()
-    Pt.block(0, 0, H, upper=True)
-    if ns:
-        Pt.block(nU, nU, rho * np.diag(cons.soft_weight), keep_zeros=False, upper=True)
-    P = Pt.csc((n, n))
+    P = _dense_hessian(H, cons, rho, n)
     Gq = Gam.T @ Qbar @ Phi
     Hq = sp.vstack([sp.csr_matrix(-Gam.T @ Qbar), sp.csr_matrix((nE, N * nx))], format="csr")
 
@@ -762,12 +769,7 @@ def _build_prestabilised(model, cons, Q, R, PN, N, rho, stages, *, K, blocks):
     # H = Tᵀ(Γ_KᵀQ̄Γ_K + ΛᵀR̄Λ)T ;  q_c = Tᵀ(Γ_KᵀQ̄Φ_K + ΛᵀR̄Ψ) x̃_0 − TᵀΓ_KᵀQ̄ r̄
     # (with the DARE's P_N and K, Γ_KᵀQ̄Φ_K + ΛᵀR̄Ψ = 0: the unconstrained optimum is c = 0, ũ = −K x̃)
     H = GT.T @ Qbar @ GT + LT.T @ Rbar @ LT
-    H = 0.5 * (H + H.T)
-    Pt = _Triplets()
-    Pt.block(0, 0, H, upper=True)
-    if ns:
-        Pt.block(nC, nC, rho * np.diag(cons.soft_weight), keep_zeros=False, upper=True)
-    P = Pt.csc((n, n))
+    P = _dense_hessian(H, cons, rho, n)
     Gq = GT.T @ Qbar @ PhiK + LT.T @ Rbar @ Psi
     Hq = sp.vstack([sp.csr_matrix(-GT.T @ Qbar), sp.csr_matrix((nE, N * nx))], format="csr")
 
