@@ -674,26 +674,6 @@ def _is_zero(c):
     return isinstance(c, (int, float)) and c == 0
 
 
-def _dot(coeffs, vals):
-    """Σ c_i v_i skipping literal-zero coefficients (saves array operations); 0 if all are zero."""
-    acc = 0
-    for c, v in zip(coeffs, vals):
-        if not (_is_zero(c) or _is_zero(v)):
-            term = v if (isinstance(c, (int, float)) and c == 1) else c * v
-            acc = term if _is_zero(acc) else acc + term
-    return acc
-
-
-def _mul(a, b):
-    return 0 if _is_zero(a) or _is_zero(b) else a * b
-
-
-def _sub(a, b):
-    if _is_zero(b):
-        return a
-    return -b if _is_zero(a) else a - b
-
-
 def solve_spd3(A, b, out=None):
     """Solve A x = b for a symmetric positive definite 3×3 A by an unrolled LDLᵀ factorisation.
 
