@@ -44,7 +44,7 @@ def test_bench_quick_prints_every_registered_row(capsys):
     assert "input_output_response" in out
     # Row 6: 2 workers against 1, and the two runs stored the same per-trial metrics (not a timing).
     assert any("2 workers" in ln for ln in body if ln.split()[0] == "6")
-    assert re.search(r"note \(row 6, .*per-trial metrics identical between the two runs", out)
+    assert re.search(r"note \(row 6, .*per-trial metrics identical between the \d+ runs", out)
 
 
 def test_bench_json_rows_and_stats_are_consistent(capsys):

@@ -50,10 +50,14 @@ process, as ``tiltup verify`` is, timed from its start to its exit, so both pay 
 the controller design (≈ 2 s), done once per campaign where it starts (the trial function's
 context, verification/runner.py): the 2-worker run designs in the parent while the pool workers
 start and import, then ships the design to them; the 1-worker run designs inline (timed
-separately).  Speed-up = T₁ / T₂ (wall),
-with the load average at each start and the CPU time of all processes beside it; the two stores'
-per-trial metrics are compared for equality (trial i depends only on its own stream and its
-chunk, never on the worker).  ``--quick`` runs 4 trials × 2 s with the toy trial function
+separately).  :data:`ROW6_REPEATS` pairs of runs, the order alternating (1 then 2 workers, then
+2 then 1, …) so that a drift in the machine's speed favours neither; speed-up = median(T₁) /
+median(T₂) (wall), goal ≥ :data:`ROW6_MIN`, with each pair's ratio, the load average at each start,
+a probe of what the machine gives two processes (between the runs of each pair) and the CPU time
+of all processes beside it; every store's per-trial metrics are compared for equality with the
+first (trial i depends only on its own stream and its chunk, never on the worker).  The ceiling is
+Amdahl's: the process start, imports and design (≈ 2.5 s of ≈ 51 s) are serial, so two free cores
+give ≈ 1.9×.  ``--quick`` runs one pair of 4 trials × 2 s with the toy trial function
 (verification/testing.py, no physics): it exercises the row and the runner's inline and pool
 paths, but its speed-up is only process start-up overhead.
 
@@ -85,6 +89,8 @@ from .bench import CPU, WALL, BenchRow, Stats
 
 ROW2_GOAL = 20.0                     #: ratio per trial (issue 10)
 ROW6_GOAL = "near 2x with 2 workers"
+ROW6_MIN = 1.8                       #: speed-up read as "near 2x"
+ROW6_REPEATS = 3                     #: pairs of runs (1 and 2 workers) in the full row 6
 ROW7_GOAL_S = 120.0                  #: s, 1,000 trials × 10 s on 2 cores (issue 8)
 ROW7_BATCH = 500                     #: trials per chunk in row 7
 ROW7_SAMPLE = 2                      #: trials of the solve_ivp baseline in row 7
@@ -506,14 +512,16 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _timed_campaign(workers: int, trials: int, duration: float, batch: int, tmp: str, trial_fn: str) -> dict:
-    """One end-to-end run in a fresh spawned process; adds its wall time (start to exit) and CPU time."""
+def _timed_campaign(workers: int, trials: int, duration: float, batch: int, tmp: str, trial_fn: str,
+                    tag: str = "") -> dict:
+    """One end-to-end run in a fresh spawned process into a fresh store (``tmp``/workers<n><tag>.sqlite);
+    adds its wall time (start to exit) and CPU time."""
     from concurrent.futures import ProcessPoolExecutor
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
     c0, w0 = _children_cpu(), WALL()
     with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
         out = pool.submit(_campaign_process, workers, trials, duration, batch,
-                          str(Path(tmp) / f"workers{workers}.sqlite"), trial_fn).result()
+                          str(Path(tmp) / f"workers{workers}{tag}.sqlite"), trial_fn).result()
     out.update(wall_s=WALL() - w0, cpu_s=_children_cpu() - c0, load=load)
     return out
 
@@ -564,42 +572,59 @@ def _metric_differences(a: dict, b: dict) -> dict:
 def campaign_row(quick: bool) -> BenchRow:
     """Row 6: the quick campaign end to end, 2 workers (ours) against 1 worker (baseline).
 
-    Full: the built-in quick campaign as shipped (60 trials × 12 s, batch 30: one chunk per worker).
-    ``quick``: 4 × 2 s, batch 2, with the toy trial function (verification/testing.py, no physics):
-    it checks the row and the runner's two paths; the design and closed loop would take a minute.
+    Full: the built-in quick campaign as shipped (60 trials × 12 s, batch 30: one chunk per worker),
+    :data:`ROW6_REPEATS` pairs of runs, the order alternating (1 then 2 workers, then 2 then 1, …) so
+    that a drift in the machine's speed does not favour either; the ratio is median(T₁) / median(T₂).
+    ``quick``: one pair of 4 × 2 s, batch 2, with the toy trial function (verification/testing.py, no
+    physics): it checks the row and the runner's two paths; the design and closed loop would take a minute.
     """
     from .campaign import DEFAULT_TRIAL_FN
     trials, duration, batch = (4, 2.0, 2) if quick else (60, 12.0, 30)
+    repeats = 1 if quick else ROW6_REPEATS
     fn = TOY_TRIAL_FN if quick else DEFAULT_TRIAL_FN
+    runs: dict[int, list[dict]] = {1: [], 2: []}
+    capacity = np.empty(repeats)
     with tempfile.TemporaryDirectory(prefix="tiltup-bench-campaign-") as tmp:
-        one = _timed_campaign(1, trials, duration, batch, tmp, fn)
-        capacity = parallel_capacity(10000 if quick else 40000)
-        two = _timed_campaign(2, trials, duration, batch, tmp, fn)
-    identical_rows = one["rows"] == two["rows"]
-    diff = _metric_differences(one["metrics"], two["metrics"])
-    same = not diff
+        for r in range(repeats):
+            first, second = (1, 2) if r % 2 == 0 else (2, 1)
+            runs[first].append(_timed_campaign(first, trials, duration, batch, tmp, fn, tag=str(r)))
+            capacity[r] = parallel_capacity(10000 if quick else 40000)
+            runs[second].append(_timed_campaign(second, trials, duration, batch, tmp, fn, tag=str(r)))
+    one, two = runs[1], runs[2]
+    ref = one[0]
+    diffs = [_metric_differences(ref["metrics"], o["metrics"]) for o in one[1:] + two]
+    diff = next((d for d in diffs if d), {})
+    identical_rows = all(o["rows"] == ref["rows"] for o in one[1:] + two)
     keys = sorted({k for ks in diff.values() for k in ks})
-    differ = "identical" if same else (f"DIFFER in {len(diff)} trial(s) (e.g. {min(diff)}; "
-                                       f"{', '.join(keys[:4])}{', ...' if len(keys) > 4 else ''})")
-    speedup = one["wall_s"] / two["wall_s"]
+    differ = "identical" if not diff else (f"DIFFER in {len(diff)} trial(s) (e.g. {min(diff)}; "
+                                           f"{', '.join(keys[:4])}{', ...' if len(keys) > 4 else ''})")
+    w1 = np.array([o["wall_s"] for o in one])
+    w2 = np.array([o["wall_s"] for o in two])
+    c1 = np.array([o["cpu_s"] for o in one])
+    c2 = np.array([o["cpu_s"] for o in two])
     work = trials * duration                       # trial-seconds simulated
-    design = (f"run_campaign {one['run_s']:.1f} s + design {one['design_s']:.1f} s inline / {two['run_s']:.1f} s "
-              f"with the pool (designed in the parent while the workers start, shipped to them)" if fn == DEFAULT_TRIAL_FN
+    ours, base = Stats.of(w2 / work), Stats.of(w1 / work)
+    speedup = base.median / ours.median
+    pairs = ", ".join(f"{a:.1f}/{b:.1f} s = {a / b:.2f}x" for a, b in zip(w1, w2))
+    design = (f"run_campaign {np.median([o['run_s'] for o in one]):.1f} s + design "
+              f"{np.median([o['design_s'] for o in one]):.1f} s inline / "
+              f"{np.median([o['run_s'] for o in two]):.1f} s with the pool (designed in the parent while the "
+              f"workers start, shipped to them); medians" if fn == DEFAULT_TRIAL_FN
               else f"trial function {fn} (no physics)")
-    note = (f"{trials} trials x {duration:g} s, batch {batch} ({-(-trials // batch)} chunks); wall {one['wall_s']:.1f} s "
-            f"/ {two['wall_s']:.1f} s (1 / 2 workers, fresh process to exit); per-trial metrics "
-            f"{differ} between the two runs"
-            f"{' (stored rows byte-identical)' if identical_rows else ''}; {one['passed']}/{trials} passed; "
-            f"load average {one['load']:.1f} / {two['load']:.1f} at the starts; the machine gave two processes "
-            f"{capacity:.2f} cores' worth between the runs (probe: 2 x T(one alone) / T(each of two at once)); "
-            f"CPU {one['cpu_s']:.1f} s / {two['cpu_s']:.1f} s (all processes; CPU1 / (CPU2 / 2) = "
-            f"{one['cpu_s'] / (two['cpu_s'] / 2):.2f}x, the speed-up two free cores would give if the chunks "
-            f"cost the same); {design}")
+    note = (f"{trials} trials x {duration:g} s, batch {batch} ({-(-trials // batch)} chunks), {repeats} pair(s) of "
+            f"runs, order alternating; wall T1/T2 per pair (fresh process to exit): {pairs}; per-trial metrics "
+            f"{differ} between the {2 * repeats} runs"
+            f"{' (stored rows byte-identical)' if identical_rows else ''}; {ref['passed']}/{trials} passed; "
+            f"load average at the starts {min(o['load'] for o in one + two):.1f}-{max(o['load'] for o in one + two):.1f}; "
+            f"the machine gave two processes {np.median(capacity):.2f} cores' worth (median; "
+            f"{capacity.min():.2f}-{capacity.max():.2f}; probe between the runs of each pair: 2 x T(one alone) / "
+            f"T(each of two at once)); CPU medians {np.median(c1):.1f} s / {np.median(c2):.1f} s (all processes; "
+            f"CPU1 / (CPU2 / 2) = {np.median(c1) / (np.median(c2) / 2):.2f}x, the speed-up two free cores would give "
+            f"if the chunks cost the same); {design}")
     return BenchRow(row=6, name=f"campaign end to end ({trials} x {duration:g} s{', toy trial' if quick else ''}), "
-                                f"2 workers", per="trial-second",
-                    ours=Stats.of([two["wall_s"] / work]), baseline=Stats.of([one["wall_s"] / work]),
+                                f"2 workers", per="trial-second", ours=ours, baseline=base,
                     baseline_name="the same campaign with 1 worker (inline), fresh process, fresh store",
-                    goal=f"{ROW6_GOAL} (>= 1.8x)", met=bool(speedup >= 1.8 and same), note=note)
+                    goal=f"{ROW6_GOAL} (>= {ROW6_MIN:g}x)", met=bool(speedup >= ROW6_MIN and not diff), note=note)
 
 
 # --- row 7: issue 8's figure, 1,000 × 10 s with 2 workers -------------------------------------
