@@ -56,8 +56,9 @@ median(T₂) (wall), goal ≥ :data:`ROW6_MIN`, with each pair's ratio, the load
 a probe of what the machine gives two processes (between the runs of each pair) and the CPU time
 of all processes beside it; every store's per-trial metrics are compared for equality with the
 first (trial i depends only on its own stream and its chunk, never on the worker).  The ceiling is
-Amdahl's: the process start, imports and design (≈ 2.5 s of ≈ 51 s) are serial, so two free cores
-give ≈ 1.9×.  ``--quick`` runs one pair of 4 trials × 2 s with the toy trial function
+Amdahl's: the process start, imports and design (≈ 2 s of ≈ 50 s, the design slower with the
+workers' imports beside it) are serial and the two chunks differ by ≈ 1 s, so two free, equal cores
+give ≈ 1.85×.  ``--quick`` runs one pair of 4 trials × 2 s with the toy trial function
 (verification/testing.py, no physics): it exercises the row and the runner's inline and pool
 paths, but its speed-up is only process start-up overhead.
 
