@@ -9,8 +9,8 @@ DARE solution; without saturation V(x̃⁺) − V(x̃) = −x̃ᵀ(Q + KᵀRK)x�
 
 with ρ_j the largest value for which
 
-1. the set lies inside |θ| < θ_max (10°): the largest |θ| on the ellipsoid is √(ρ (S⁻¹)_θθ), so
-   ρ ≤ ρ_θ = θ_max² / (S⁻¹)_θθ (closed form), and
+1. the set lies inside |θ̃| < θ_max = :data:`HANDOVER_THETA_MAX` (9°): the largest |θ̃| on the
+   ellipsoid is √(ρ (S⁻¹)_θθ), so ρ ≤ ρ_θ = θ_max² / (S⁻¹)_θθ (closed form), and
 2. V decreases under saturation on sampled states: for N states drawn uniformly in E_j (uniform
    direction z/|z| mapped through S^{-1/2}, radius ρ^{1/2} w^{1/n}), V(x̃⁺) < V(x̃); ρ is found by
    bisection (V decreasing on the samples is monotone in ρ only approximately, so the bisection
@@ -21,7 +21,15 @@ are interpolated linearly in Ω with ρ taken as the smaller neighbour's (conser
 
 The guard is evaluated on the *estimated* balance state relative to the incoming controller's
 reference (which starts at the current position, yaw rate and flywheel speed: bumpless), so in
-practice it measures θ − θ_eq, v and θ̇ together, not the angle alone.
+practice it measures θ − θ_eq, v and θ̇ together, not the angle alone.  Because it reads the
+estimate, the true state at the switch is the estimate plus its error, and during the fast rise
+the tilt estimate lags (0.4–0.75° at the switch in the trials below).  So θ_max is
+the 10° bound of the balance linearisation (:data:`LINEARISATION_BOUND`, also the campaigns'
+tilt bound) less :data:`ESTIMATE_ALLOWANCE` = 1°, the error the estimator is verified to stay
+within at the switch (the campaigns' ``estimation_error`` requirement): with the set reaching
+10°, switches on the set's edge put the true θ at 10.0–10.3° (14 of 1,000 default-campaign trials
+failed the tilt bound at the switch instant alone).
+(θ_eq = 0 at every node of the reference vehicle's schedule.)
 
 References: Khalil, *Nonlinear Systems*, 3rd ed., §8.2 (estimating the region of attraction by
 Lyapunov sublevel sets); Hu & Lin, *Control Systems with Actuator Saturation*, 2001.
@@ -36,9 +44,14 @@ import numpy as np
 
 from plants.checks import InputError, as_array
 
-__all__ = ["HandoverSet", "verify_level", "largest_level", "design_handover_set"]
+__all__ = ["HandoverSet", "verify_level", "largest_level", "design_handover_set", "HANDOVER_THETA_MAX",
+           "LINEARISATION_BOUND", "ESTIMATE_ALLOWANCE"]
 
 THETA = 1   # index of θ in the balance state (plants/linearise.py)
+
+LINEARISATION_BOUND = math.radians(10.0)   #: rad, |θ| below which the balance plant is linearised and verified
+ESTIMATE_ALLOWANCE = math.radians(1.0)     #: rad, room left for the tilt estimate's error at the switch
+HANDOVER_THETA_MAX = LINEARISATION_BOUND - ESTIMATE_ALLOWANCE   #: rad, |θ̃| bound of the handover set (9°)
 
 
 class LevelCheck(NamedTuple):
@@ -71,7 +84,7 @@ def verify_level(A, B, K, S, u_eq, u_max, rho, *, samples=4000, rng=None) -> Lev
     return LevelCheck(float(rho), samples, int(np.count_nonzero(~ok)), float(np.max(Vp / V)))
 
 
-def largest_level(A, B, K, S, u_eq, u_max, *, theta_max=math.radians(10.0), samples=4000, seed=20261215,
+def largest_level(A, B, K, S, u_eq, u_max, *, theta_max=HANDOVER_THETA_MAX, samples=4000, seed=20261215,
                   iterations=30) -> tuple[float, float]:
     """(ρ, ρ_θ): the largest verified level and the closed-form angle bound (module docstring)."""
     Sinv = np.linalg.inv(S)
@@ -138,7 +151,7 @@ class HandoverSet:
                    np.asarray(d["rho_theta"], float), float(d["theta_max_rad"]))
 
 
-def design_handover_set(models, *, u_max, theta_max=math.radians(10.0), samples=4000, seed=20261215) -> HandoverSet:
+def design_handover_set(models, *, u_max, theta_max=HANDOVER_THETA_MAX, samples=4000, seed=20261215) -> HandoverSet:
     """The handover set from per-node designs ``models``: a sequence of (yaw_rate, A, B, K, S, u_eq)."""
     rows = []
     for om, A, B, K, S, u_eq in models:

@@ -74,8 +74,10 @@ def design():
     return controller_design("reference")
 
 
-def test_handover_set_inside_10_degrees_and_verified(design):
+def test_handover_set_inside_9_degrees_and_verified(design):
+    """The set stops the estimator's 1° allowance short of the 10° linearisation bound (controllers/handover.py)."""
     hs = design.handover
+    assert hs.theta_max == pytest.approx(math.radians(9.0), rel=1e-12)
     assert np.all(hs.rho > 0) and np.all(hs.rho <= hs.rho_theta * (1 + 1e-12))
     sch = design.balance.schedule
     j = int(np.argmin(np.abs(sch.flywheel_speed - NOMINAL_WF)))
@@ -86,7 +88,7 @@ def test_handover_set_inside_10_degrees_and_verified(design):
         e = np.zeros(S_.shape[0]); e[1] = 1.0
         xstar = math.sqrt(hs.rho[i]) * Sinv @ e / math.sqrt(e @ Sinv @ e)
         assert xstar @ S_ @ xstar == pytest.approx(hs.rho[i], rel=1e-9)
-        assert abs(xstar[1]) <= math.radians(10.0) * (1 + 1e-9)
+        assert abs(xstar[1]) <= math.radians(9.0) * (1 + 1e-9)
     # V decreases on an independent sample (other seed) at the verified level
     from plants.linearise import linearise, operating_point
     node = sch.node(int(np.argmin(np.abs(sch.yaw_rate - 3.0))), j)
@@ -117,7 +119,7 @@ def test_states_in_the_handover_set_are_caught_by_the_nonlinear_balance_loop(des
     x0 = x_eq[0] + math.sqrt(rho) * z
     dyn = balance_dynamics("reference")
     x, u = simulate_sampled(dyn, x0, K[0], x_eq[0], u_eq[0], dt=0.002, steps=1500, u_max=np.array([1.2, 1.2, 0.2]))
-    assert np.all(np.abs(x0[:, 1] - x_eq[0, 1]) <= math.radians(10) + 1e-9)
+    assert np.all(np.abs(x0[:, 1] - x_eq[0, 1]) <= math.radians(9) + 1e-9)
     assert np.max(np.abs(x[-1, :, 1])) < math.radians(0.5)      # all caught and settled
     assert np.max(np.abs(x[:, :, 1])) < math.radians(30)
 

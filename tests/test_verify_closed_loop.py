@@ -114,8 +114,29 @@ def test_run_replays_a_campaign_trial_exactly(campaign_file, verified):
     else:
         assert float(line.split()[1]) == pytest.approx(ht, abs=5e-4)
     bad = subprocess.run([sys.executable, "-m", "verification.cli", "run", "--campaign", str(campaign_file),
-                          "--trial", "99"], capture_output=True, text=True, timeout=120)
+                          "--trial", "-1"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "--trial" in bad.stderr
+
+
+def test_run_replays_a_trial_beyond_the_files_count(tmp_path):
+    """`tiltup verify --trials 1000` on a 300-trial file reports trials >= 300 with the file's replay command:
+    that command must replay them (trial i's stream does not depend on the number of trials)."""
+    camp = tmp_path / "short.toml"
+    camp.write_text(CAMPAIGN.format(extra="").replace("duration = 5.0", "duration = 0.5"))
+    c = load_campaign(camp)
+    from verification.campaign import draw_trial, nominal_parameters
+    from plants.vehicle import load_vehicle
+    base = load_vehicle(c.vehicle)
+    params, _ = draw_trial(c.with_trials(10), TrialSpec(7, c.seed), nominal_parameters(c, base), base)
+    r = subprocess.run([sys.executable, "-m", "verification.cli", "run", "--campaign", str(camp),
+                        "--seed", str(c.seed), "--trial", "7"], capture_output=True, text=True, timeout=300)
+    assert r.returncode in (0, 1) and "Traceback" not in r.stderr, r.stderr
+    assert "beyond the file's 3 trials" in r.stdout
+    printed = {ln.split()[0]: float(ln.split()[1]) for ln in r.stdout.split("parameters:")[1].split("mode timeline:")[0]
+               .splitlines() if ln.strip()}
+    assert set(printed) == set(params)
+    for k, v in params.items():
+        assert printed[k] == pytest.approx(v, rel=1e-5, abs=1e-12), k          # printed with 6 significant digits
 
 
 BROKEN = """

@@ -15,7 +15,6 @@ atomically; a malformed design file is one line on stderr and exit code 2.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +54,7 @@ def controller_design_from_balance(vehicle, balance):
     from .system import ControllerDesign, schedule_models
     v = load_vehicle(vehicle)
     u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
-    hs = design_handover_set(schedule_models(v, balance), u_max=u_max, theta_max=math.radians(10.0))
+    hs = design_handover_set(schedule_models(v, balance), u_max=u_max)
     return ControllerDesign(v, balance, hs, design_tiltup(v, TiltupSettings()))
 
 

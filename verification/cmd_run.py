@@ -94,12 +94,15 @@ def _replay(args) -> int:
     c = load_campaign(args.campaign)
     if c.vehicle != args.vehicle and args.vehicle != "reference":
         raise InputError(f"{c.source}: vehicle = {c.vehicle!r}, but the command line names {args.vehicle!r}")
-    if args.trial >= c.trials:
-        raise InputError(f"--trial = {args.trial}: campaign {c.name!r} has {c.trials} trials (0..{c.trials - 1})")
+    # Trial i's draws come from SeedSequence(seed, spawn_key=(i,)) alone, not from the number of trials, so
+    # an index beyond the file's count is still that trial (e.g. of `tiltup verify --trials 1000`).
     run = run_trials(c, [TrialSpec(args.trial, args.seed)])
     res, log = run.results[0], run.log
     print(f"tiltup run: replay of trial {args.trial} of campaign {c.name!r} ({c.source}), root seed {args.seed}, "
           f"{c.controller.value.upper()}, {c.duration:g} s")
+    if args.trial >= c.trials:
+        print(f"note: trial {args.trial} lies beyond the file's {c.trials} trials (0..{c.trials - 1}); it is the "
+              f"trial {args.trial} of any run of this campaign with more trials (tiltup verify --trials N)")
     print("parameters:")
     for k, val in sorted(res.params.items()):
         print(f"  {k:40s} {val:.6g}")

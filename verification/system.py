@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import enum
 import functools
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from controllers.balance import MpcBalance, ScheduledLqr
 from controllers.estimators import TiltFilter, design_estimator, Estimator
-from controllers.handover import HandoverSet, design_handover_set
+from controllers.handover import HANDOVER_THETA_MAX, HandoverSet, design_handover_set
 from controllers.supervisor import Supervisor, SupervisorSettings
 from controllers.tiltup import TiltupFeedforward, TiltupParams, TiltupSettings, check_feedforward, design_tiltup, \
     feedforward_from_trajectory
@@ -72,7 +71,7 @@ def _design_cached(v: Vehicle, tiltup: TiltupSettings, theta_max: float):
 
 
 def controller_design(vehicle, *, tiltup: TiltupSettings = TiltupSettings(),
-                      theta_max: float = math.radians(10.0)) -> ControllerDesign:
+                      theta_max: float = HANDOVER_THETA_MAX) -> ControllerDesign:
     v = load_vehicle(vehicle)
     return _design_cached(v, tiltup, float(theta_max))
 
