@@ -7,7 +7,7 @@
       <property name="controller" value="lqr" />
       <property name="root_seed" value="20261213" />
       <property name="trials" value="300" />
-      <property name="failures" value="7" />
+      <property name="failures" value="4" />
       <property name="confidence" value="0.95" />
       <property name="target_failure_rate" value="0.05" />
     </properties>
@@ -27,10 +27,10 @@
         <property name="statement" value="|θ| &lt; 10° for 2 s after the handover and never falls in BALANCE" />
         <property name="trials" value="300" />
         <property name="applicable" value="298" />
-        <property name="failures" value="5" />
+        <property name="failures" value="2" />
         <property name="worst_margin" value="-1" />
         <property name="worst_trial" value="3" />
-        <property name="failure_rate_upper" value="0.0347222" />
+        <property name="failure_rate_upper" value="0.0208362" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="command_jump" time="0">
@@ -39,8 +39,8 @@
         <property name="trials" value="300" />
         <property name="applicable" value="298" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.86271" />
-        <property name="worst_trial" value="246" />
+        <property name="worst_margin" value="0.864338" />
+        <property name="worst_trial" value="174" />
         <property name="failure_rate_upper" value="0.00993608" />
       </properties>
     </testcase>
@@ -51,7 +51,7 @@
         <property name="applicable" value="298" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1e-09" />
-        <property name="worst_trial" value="22" />
+        <property name="worst_trial" value="43" />
         <property name="failure_rate_upper" value="0.00993608" />
       </properties>
     </testcase>
@@ -124,10 +124,10 @@
     <testcase classname="tiltup.verify.default" name="trial_pass_rate" time="0">
       <properties>
         <property name="trials" value="300" />
-        <property name="failures" value="7" />
-        <property name="failure_rate_upper" value="0.0433787" />
-        <property name="wilson_low" value="0.0113477" />
-        <property name="wilson_high" value="0.047372" />
+        <property name="failures" value="4" />
+        <property name="failure_rate_upper" value="0.0302504" />
+        <property name="wilson_low" value="0.00519696" />
+        <property name="wilson_high" value="0.0337755" />
       </properties>
     </testcase>
   </testsuite>

@@ -17,7 +17,7 @@
         <property name="trials" value="60" />
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.296" />
+        <property name="worst_margin" value="0.294" />
         <property name="worst_trial" value="55" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
@@ -28,8 +28,8 @@
         <property name="trials" value="60" />
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.0313969" />
-        <property name="worst_trial" value="25" />
+        <property name="worst_margin" value="0.118431" />
+        <property name="worst_trial" value="20" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
     </testcase>
@@ -39,8 +39,8 @@
         <property name="trials" value="60" />
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.858255" />
-        <property name="worst_trial" value="30" />
+        <property name="worst_margin" value="0.862261" />
+        <property name="worst_trial" value="15" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
     </testcase>
@@ -51,7 +51,7 @@
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1e-09" />
-        <property name="worst_trial" value="52" />
+        <property name="worst_trial" value="0" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
     </testcase>
@@ -83,7 +83,7 @@
         <property name="trials" value="60" />
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.784" />
+        <property name="worst_margin" value="0.802" />
         <property name="worst_trial" value="6" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
@@ -105,7 +105,7 @@
         <property name="trials" value="60" />
         <property name="applicable" value="60" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.912012" />
+        <property name="worst_margin" value="0.9042" />
         <property name="worst_trial" value="36" />
         <property name="failure_rate_upper" value="0.0487029" />
       </properties>
