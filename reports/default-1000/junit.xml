@@ -7,7 +7,7 @@
       <property name="controller" value="lqr" />
       <property name="root_seed" value="20261213" />
       <property name="trials" value="1000" />
-      <property name="failures" value="29" />
+      <property name="failures" value="15" />
       <property name="confidence" value="0.95" />
       <property name="target_failure_rate" value="0.05" />
     </properties>
@@ -26,20 +26,20 @@
       <properties>
         <property name="statement" value="|θ| &lt; 10° for 2 s after the handover and never falls in BALANCE" />
         <property name="trials" value="1000" />
-        <property name="applicable" value="993" />
-        <property name="failures" value="19" />
+        <property name="applicable" value="992" />
+        <property name="failures" value="4" />
         <property name="worst_margin" value="-1" />
         <property name="worst_trial" value="3" />
-        <property name="failure_rate_upper" value="0.0277553" />
+        <property name="failure_rate_upper" value="0.00912995" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="command_jump" time="0">
       <properties>
         <property name="statement" value="command jump at the switch ≤ 10 % of the wheel torque limit" />
         <property name="trials" value="1000" />
-        <property name="applicable" value="993" />
+        <property name="applicable" value="992" />
         <property name="failures" value="0" />
-        <property name="worst_margin" value="0.755388" />
+        <property name="worst_margin" value="0.789934" />
         <property name="worst_trial" value="517" />
         <property name="failure_rate_upper" value="0.00299125" />
       </properties>
@@ -48,10 +48,10 @@
       <properties>
         <property name="statement" value="torque rate within its limit for 200 ms after the switch" />
         <property name="trials" value="1000" />
-        <property name="applicable" value="993" />
+        <property name="applicable" value="992" />
         <property name="failures" value="0" />
         <property name="worst_margin" value="1e-09" />
-        <property name="worst_trial" value="22" />
+        <property name="worst_trial" value="43" />
         <property name="failure_rate_upper" value="0.00299125" />
       </properties>
     </testcase>
@@ -60,10 +60,10 @@
         <property name="statement" value="unclipped command saturated ≤ 100 ms" />
         <property name="trials" value="1000" />
         <property name="applicable" value="1000" />
-        <property name="failures" value="8" />
+        <property name="failures" value="9" />
         <property name="worst_margin" value="-1" />
         <property name="worst_trial" value="78" />
-        <property name="failure_rate_upper" value="0.0143882" />
+        <property name="failure_rate_upper" value="0.0156526" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="single_handover" time="0">
@@ -71,28 +71,28 @@
         <property name="statement" value="exactly one handover, no switch after a dwell &lt; 0.5 s" />
         <property name="trials" value="1000" />
         <property name="applicable" value="1000" />
-        <property name="failures" value="7" />
+        <property name="failures" value="8" />
         <property name="worst_margin" value="-0.25" />
         <property name="worst_trial" value="78" />
-        <property name="failure_rate_upper" value="0.0131077" />
+        <property name="failure_rate_upper" value="0.0143882" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="settling" time="0">
       <properties>
         <property name="statement" value="settled within 2° within 1 s of the handover" />
         <property name="trials" value="1000" />
-        <property name="applicable" value="993" />
-        <property name="failures" value="5" />
+        <property name="applicable" value="992" />
+        <property name="failures" value="4" />
         <property name="worst_margin" value="-1" />
         <property name="worst_trial" value="3" />
-        <property name="failure_rate_upper" value="0.0104841" />
+        <property name="failure_rate_upper" value="0.00912995" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="no_slip" time="0">
       <properties>
         <property name="statement" value="wheel slip in BALANCE ≤ 10 ms" />
         <property name="trials" value="1000" />
-        <property name="applicable" value="993" />
+        <property name="applicable" value="992" />
         <property name="failures" value="1" />
         <property name="worst_margin" value="-1" />
         <property name="worst_trial" value="517" />
@@ -103,11 +103,11 @@
       <properties>
         <property name="statement" value="|θ̂ − θ| at the switch &lt; 1°" />
         <property name="trials" value="1000" />
-        <property name="applicable" value="993" />
-        <property name="failures" value="5" />
+        <property name="applicable" value="992" />
+        <property name="failures" value="4" />
         <property name="worst_margin" value="-1" />
         <property name="worst_trial" value="3" />
-        <property name="failure_rate_upper" value="0.0104841" />
+        <property name="failure_rate_upper" value="0.00912995" />
       </properties>
     </testcase>
     <testcase classname="tiltup.verify.default" name="simulation_valid" time="0">
@@ -124,10 +124,10 @@
     <testcase classname="tiltup.verify.default" name="trial_pass_rate" time="0">
       <properties>
         <property name="trials" value="1000" />
-        <property name="failures" value="29" />
-        <property name="failure_rate_upper" value="0.0393319" />
-        <property name="wilson_low" value="0.0202664" />
-        <property name="wilson_high" value="0.0413384" />
+        <property name="failures" value="15" />
+        <property name="failure_rate_upper" value="0.0230035" />
+        <property name="wilson_low" value="0.00911098" />
+        <property name="wilson_high" value="0.024601" />
       </properties>
     </testcase>
   </testsuite>
