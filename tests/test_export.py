@@ -16,7 +16,7 @@ from controllers.design import DesignSettings, design_balance
 from controllers.estimators import TiltFilter, design_estimator, export_coefficients
 from controllers.supervisor import HandoverRule, SupervisorSettings
 from verification.cli import main
-from verification.cmd_export import controller_design_from_balance
+from verification.system import controller_design_from_balance
 from verification.system import controller_design
 
 

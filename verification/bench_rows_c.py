@@ -33,7 +33,7 @@ def _design(quick: bool):
     if not quick:
         return controller_design("reference")
     from controllers.design import DesignSettings, design_balance
-    from .cmd_export import controller_design_from_balance
+    from .system import controller_design_from_balance
     st = DesignSettings(yaw_rate_nodes=(-4.0, 0.0, 4.0), flywheel_speed_factors=(0.9, 1.1))
     return controller_design_from_balance("reference", design_balance("reference", st))
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 
 from controllers.estimators import TiltFilter, design_estimator
 from controllers.export import (JSON_NAME, PRECISIONS, c_files, export_controller, json_text, write_files)
@@ -44,18 +43,6 @@ def add_parser(sub):
 def _is_design_file(spec: str) -> bool:
     path = Path(spec)
     return spec not in PRESETS and path.suffix.lower() == ".json"
-
-
-def controller_design_from_balance(vehicle, balance):
-    """ControllerDesign of a given balance design: the handover set and the tilt-up law built from its
-    gain schedule and the vehicle exactly as verification/system.controller_design builds them."""
-    from controllers.handover import design_handover_set
-    from controllers.tiltup import TiltupSettings, design_tiltup
-    from .system import ControllerDesign, schedule_models
-    v = load_vehicle(vehicle)
-    u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
-    hs = design_handover_set(schedule_models(v, balance), u_max=u_max)
-    return ControllerDesign(v, balance, hs, design_tiltup(v, TiltupSettings()))
 
 
 def design_from_file(path, vehicle=None):
@@ -85,6 +72,7 @@ def design_from_file(path, vehicle=None):
     if inputs_hash(v, balance.settings) != balance.inputs_hash:
         raise InputError(f"{path}: inputs_hash = {balance.inputs_hash[:16]}…: the design was not made for vehicle "
                          f"{v.name!r} ({v.source}) with its settings")
+    from .system import controller_design_from_balance
     return controller_design_from_balance(v, balance)
 
 

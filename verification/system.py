@@ -61,13 +61,20 @@ def schedule_models(vehicle, balance):
     return rows
 
 
-@functools.lru_cache(maxsize=8)
-def _design_cached(v: Vehicle, tiltup: TiltupSettings, theta_max: float):
-    from controllers.design import design_balance
-    balance = design_balance(v)
+def controller_design_from_balance(vehicle, balance, *, tiltup: TiltupSettings = TiltupSettings(),
+                                   theta_max: float = HANDOVER_THETA_MAX) -> ControllerDesign:
+    """ControllerDesign of a given balance design: the handover set and the tilt-up law built from its
+    gain schedule and the vehicle (the rest of :func:`controller_design`; also the export's path)."""
+    v = load_vehicle(vehicle)
     u_max = np.array([v.motors.wheel.torque_limit] * 2 + [v.motors.flywheel.torque_limit])
     hs = design_handover_set(schedule_models(v, balance), u_max=u_max, theta_max=theta_max)
     return ControllerDesign(v, balance, hs, design_tiltup(v, tiltup))
+
+
+@functools.lru_cache(maxsize=8)
+def _design_cached(v: Vehicle, tiltup: TiltupSettings, theta_max: float):
+    from controllers.design import design_balance
+    return controller_design_from_balance(v, design_balance(v), tiltup=tiltup, theta_max=theta_max)
 
 
 def controller_design(vehicle, *, tiltup: TiltupSettings = TiltupSettings(),
